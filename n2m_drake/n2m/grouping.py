@@ -138,7 +138,7 @@ def knn_indices(xyz: np.ndarray, query_xyz: np.ndarray, k: int) -> np.ndarray:
     query_xyz = np.ascontiguousarray(query_xyz, dtype=np.float32)
     if k > xyz.shape[0]:
         raise ValueError(f"kNN with k={k} needs at least {k} points, the cloud has {xyz.shape[0]}")
-    with _single_threaded_kdtree():
+    with single_threaded_kdtree():
         _, idx = KDTree(xyz).query(query_xyz, k=k)
     return np.asarray(idx, dtype=np.int64).reshape(query_xyz.shape[0], k)
 
@@ -183,7 +183,7 @@ def group_batch(
 
 
 @contextlib.contextmanager
-def _single_threaded_kdtree() -> Iterator[None]:
+def single_threaded_kdtree() -> Iterator[None]:
     """Run pykdtree queries on one OpenMP thread, restoring the thread count afterwards.
 
     A query of ~64 centres gains nothing from threads, and on a shared or oversubscribed

@@ -22,6 +22,11 @@ REFERENCE_STANDOFF_M = 0.55
 GRASP_ABOVE_CENTER_M = 0.03
 LIFT_HEIGHT_M = 0.10
 HOLD_S = 1.0
+# A grasp that closed on nothing: the fingers are nearly shut (the box is 5 cm thick) while
+# the box still stands on the table, for this long. Learned policies that miss do not reopen,
+# so the trial is ended as a detected failure instead of running to the timeout.
+MISSED_WIDTH_M = 0.01
+MISSED_FOR_S = 0.5
 
 
 def grasp_yaw(R_BO, current_yaw: float) -> float:
@@ -55,6 +60,11 @@ class PickMonitor(TaskMonitor):
         )
         self._lifted_since = None
         self._was_lifted = False
+        self._fingers = [
+            plant.GetJointByName(name, station.arm_instance).position_start()
+            for name in ("panda_finger_joint1", "panda_finger_joint2")
+        ]
+        self._shut_since = None
 
     def box_height(self, context) -> float:
         """Height of the box bottom above the table top (m)."""
@@ -62,11 +72,22 @@ class PickMonitor(TaskMonitor):
         z = self.station.plant.EvalBodyPoseInWorld(plant_context, self._box).translation()[2]
         return z - BOX_HALF_HEIGHT_M - self._table_z
 
+    def finger_width(self, context) -> float:
+        """Opening between the two fingers (m)."""
+        q = self.station.plant.GetPositions(self.station.plant.GetMyContextFromRoot(context))
+        return float(sum(q[i] for i in self._fingers))
+
     def task_status(self, context) -> TaskStatus:
         t = context.get_time()
         h = self.box_height(context)
         if h < -0.1:
             return TaskStatus(True, False, "object_dropped")
+        if h < 0.02 and self.finger_width(context) < MISSED_WIDTH_M:
+            self._shut_since = t if self._shut_since is None else self._shut_since
+            if t - self._shut_since >= MISSED_FOR_S:
+                return TaskStatus(True, False, "grasp_missed")
+        else:
+            self._shut_since = None
         if h >= LIFT_HEIGHT_M:
             self._was_lifted = True
             self._lifted_since = t if self._lifted_since is None else self._lifted_since

@@ -60,6 +60,36 @@ def test_box_on_the_floor_is_a_drop(pick_setup):
     assert status.done and not status.success and status.reason == "object_dropped"
 
 
+def _set_fingers(station, context, width):
+    plant = station.plant
+    for name in ("panda_finger_joint1", "panda_finger_joint2"):
+        plant.GetJointByName(name).set_translation(station.plant_context(context), 0.5 * width)
+
+
+def test_gripper_shut_on_nothing_is_a_missed_grasp(pick_setup):
+    task, station, diagram = pick_setup
+    context = diagram.CreateDefaultContext()
+    monitor = task.make_monitor(station, context)
+    _set_fingers(station, context, 0.004)
+    for t in np.arange(0.0, 0.45, 0.1):
+        context.SetTime(t)
+        assert not monitor.task_status(context).done
+    context.SetTime(0.55)
+    status = monitor.task_status(context)
+    assert status.done and not status.success and status.reason == "grasp_missed"
+
+
+def test_gripper_shut_on_the_box_or_open_is_not_a_miss(pick_setup):
+    task, station, diagram = pick_setup
+    for width in (0.05, 0.08):  # closed on the 5 cm box / open
+        context = diagram.CreateDefaultContext()
+        monitor = task.make_monitor(station, context)
+        _set_fingers(station, context, width)
+        for t in np.arange(0.0, 2.0, 0.1):
+            context.SetTime(t)
+            assert not monitor.task_status(context).done
+
+
 def test_reference_pose_faces_the_box_from_the_front(pick_setup):
     task, station, diagram = pick_setup
     context = diagram.CreateDefaultContext()

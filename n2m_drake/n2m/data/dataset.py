@@ -232,9 +232,11 @@ def make_dataloader(
     num_workers: int = 0,
     seed: int = 0,
     drop_last: bool = False,
+    collate_fn=None,
 ) -> DataLoader:
     """A DataLoader over `dataset` with a seeded shuffle and one torch thread per worker.
-    Workers are not persistent, so each epoch's workers see `dataset.set_epoch`."""
+    Workers are not persistent, so each epoch's workers see `dataset.set_epoch`. `collate_fn`
+    (picklable) turns a list of items into a batch (default: torch's default collation)."""
     generator = torch.Generator()
     generator.manual_seed(seed)
     return DataLoader(
@@ -245,4 +247,5 @@ def make_dataloader(
         generator=generator,
         worker_init_fn=_worker_init if num_workers > 0 else None,
         drop_last=drop_last,
+        collate_fn=collate_fn,
     )

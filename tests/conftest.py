@@ -1,4 +1,5 @@
-"""Synthetic scenes for the N2M data tests: known geometry, no Drake."""
+"""Shared fixtures: synthetic scenes and rollouts for the N2M data, training and inference tests
+(known geometry, no Drake)."""
 
 import numpy as np
 import pytest

@@ -1,0 +1,214 @@
+"""N2M inference (design §5): ego-centric cloud in, a collision-free base pose out.
+
+`N2MInference.predict(cloud_W, X_WB)`:
+
+1. **filter** — the cloud (world frame, robot pixels already removed) is expressed in the
+   current base frame B (the frame the network was trained in: a sample's frame is a robot
+   frame), reduced to one point per 2 cm voxel, cleaned of statistical outliers, and
+   `num_points` points are drawn (seeded; with replacement when fewer remain) — the same
+   voxel size and point count as the training samples (`AugmentConfig`).
+2. **forward** — FPS + kNN grouping and the network (bf16 autocast, one sample).
+3. **sampling** — candidate poses: the mode means by decreasing weight, then `num_samples`
+   draws from the mixture ordered by decreasing density; all mapped to world.
+4. **footprint** — the first candidate whose base rectangle is free in the 2 cm occupancy
+   grid of the filtered cloud (points 5 cm – 2 m above the floor) is returned. When none is
+   free the result says so (`collision_free=False`, pose = the best mode mean).
+
+Every stage is timed (`InferenceResult.timing_ms`); the `n2m` bench section reports them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from pykdtree.kdtree import KDTree
+
+from n2m_drake.n2m.data.augment import se2_compose
+from n2m_drake.n2m.grouping import single_threaded_kdtree
+from n2m_drake.n2m.model import N2MNet, load_checkpoint
+from n2m_drake.perception.cloud import PointCloudXYZRGB
+from n2m_drake.perception.filters import voxel_downsample
+from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
+from n2m_drake.perception.stitch import wrap_angle
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    """Inference settings.
+
+    Attributes:
+        voxel_m: voxel filter size (training samples use the same, `AugmentConfig.voxel_m`).
+        outlier_neighbors, outlier_std_ratio: statistical outlier removal on the drawn points
+            (0 neighbours: off; 3σ: only isolated points, which training samples lack).
+        num_points: points fed to the network (`AugmentConfig.num_points`).
+        num_samples: mixture draws after the mode means.
+        occupancy_resolution_m, occupancy_min_height_m, occupancy_max_height_m: the grid the
+            footprint is checked against.
+        bf16: run the network under bf16 autocast (as trained).
+        seed: seeds the point draw and the mixture samples (the same input gives the same pose).
+    """
+
+    voxel_m: float = 0.02
+    outlier_neighbors: int = 8
+    outlier_std_ratio: float = 3.0
+    num_points: int = 8192
+    num_samples: int = 100
+    occupancy_resolution_m: float = 0.02
+    occupancy_min_height_m: float = 0.05
+    occupancy_max_height_m: float = 2.0
+    bf16: bool = True
+    seed: int = 0
+
+
+@dataclass
+class InferenceResult:
+    """What one prediction produced.
+
+    Attributes:
+        X_WB: the chosen base pose (world), or the best mode mean when no candidate was free.
+        collision_free: whether X_WB's footprint is free.
+        candidates_tried: candidates checked up to and including the chosen one (all when none).
+        weights, means_W, covariances: the mixture (K,), (K, 3) in world, (K, 3, 3) in the
+            base frame's axes (θ unchanged by the frame change).
+        candidates_W: every candidate (K + num_samples, 3) in world, in the order tried.
+        timing_ms: filter / forward / sampling / footprint / total wall times.
+    """
+
+    X_WB: np.ndarray
+    collision_free: bool
+    candidates_tried: int
+    weights: np.ndarray
+    means_W: np.ndarray
+    covariances: np.ndarray
+    candidates_W: np.ndarray
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
+    """n indices into k items: without replacement when k >= n, else all + random repeats."""
+    if k >= n:
+        return rng.choice(k, n, replace=False)
+    return np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
+
+
+def _inlier_mask(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
+    """Open3D's statistical outlier rule on `xyz` (mean distance to the k nearest others)."""
+    with single_threaded_kdtree():
+        dist, _ = KDTree(np.ascontiguousarray(xyz, dtype=np.float32)).query(xyz, k=k + 1)
+    mean = dist[:, 1:].mean(axis=1)
+    return mean <= mean.mean() + std_ratio * mean.std()
+
+
+def _to_base_frame(xyz_W: np.ndarray, X_WB: np.ndarray) -> np.ndarray:
+    c, s = np.cos(X_WB[2]), np.sin(X_WB[2])
+    d = xyz_W[:, :2] - np.asarray(X_WB[:2], dtype=np.float32)
+    out = np.empty_like(xyz_W, dtype=np.float32)
+    out[:, 0] = c * d[:, 0] + s * d[:, 1]
+    out[:, 1] = -s * d[:, 0] + c * d[:, 1]
+    out[:, 2] = xyz_W[:, 2]
+    return out
+
+
+class N2MInference:
+    """Runs a trained N2MNet on clouds (see the module docstring)."""
+
+    def __init__(
+        self,
+        model: N2MNet,
+        config: InferenceConfig | None = None,
+        footprint: Footprint | None = None,
+    ) -> None:
+        self.model = model.eval()
+        self.config = config or InferenceConfig()
+        self.footprint = footprint or Footprint()
+        self.levels = model.grouping_levels()
+
+    @classmethod
+    def from_checkpoint(cls, path, config: InferenceConfig | None = None) -> N2MInference:
+        """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`)."""
+        return cls(load_checkpoint(path).model, config)
+
+    def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray):
+        """(points (num_points, 6) float32 in B, the voxel-filtered cloud in world).
+
+        The outlier statistic is computed on the drawn points (the density the network sees):
+        a point whose mean distance to its `outlier_neighbors` nearest drawn points exceeds
+        the mean of that statistic by `outlier_std_ratio` standard deviations is replaced by
+        a redraw among the inliers. On 2 cores this costs ~2 ms instead of ~35 ms on the
+        ~40k voxels of a head-camera view (most of a 320 × 240 view is far, sparse surface).
+        """
+        c = self.config
+        if len(cloud_W) == 0:
+            raise ValueError("N2M inference: the observation cloud is empty")
+        filtered = voxel_downsample(cloud_W, c.voxel_m) if c.voxel_m else cloud_W
+        rng = np.random.default_rng(c.seed)
+        pick = _draw(rng, len(filtered), c.num_points)
+        xyz = filtered.xyz[pick]
+        if c.outlier_neighbors > 0 and len(xyz) > c.outlier_neighbors + 1:
+            inlier = _inlier_mask(xyz, c.outlier_neighbors, c.outlier_std_ratio)
+            if inlier.any() and not inlier.all():
+                kept = pick[inlier]
+                refill = kept[_draw(rng, len(kept), len(pick) - len(kept))]
+                pick = np.concatenate([kept, refill])
+                xyz = filtered.xyz[pick]
+        points = np.empty((c.num_points, 6), dtype=np.float32)
+        points[:, :3] = _to_base_frame(xyz, X_WB)
+        points[:, 3:] = filtered.rgb[pick].astype(np.float32) / 255.0
+        return points, filtered
+
+    def predict(self, cloud_W: PointCloudXYZRGB, X_WB) -> InferenceResult:
+        """The pose for `cloud_W` observed from base pose `X_WB` = [x, y, θ] (world)."""
+        c = self.config
+        X_WB = np.asarray(X_WB, dtype=np.float64).reshape(3)
+        t0 = time.perf_counter()
+        points, filtered = self.preprocess(cloud_W, X_WB)
+        t1 = time.perf_counter()
+        groups = self.model.group([points])
+        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=c.bf16):
+            params = self.model(torch.from_numpy(points)[None], groups)
+        t2 = time.perf_counter()
+        generator = torch.Generator().manual_seed(c.seed)
+        modes_B = params.mode_means()[0].numpy().astype(np.float64)
+        if c.num_samples > 0:
+            samples = params.sample(c.num_samples, generator)
+            density = params.log_prob(samples)[0].numpy()
+            samples_B = samples[0].numpy().astype(np.float64)[np.argsort(-density, kind="stable")]
+            candidates_B = np.concatenate([modes_B, samples_B])
+        else:
+            candidates_B = modes_B
+        candidates_W = se2_compose(X_WB, candidates_B)
+        candidates_W[:, 2] = wrap_angle(candidates_W[:, 2])
+        t3 = time.perf_counter()
+        reach = self.footprint.max_radius_m(inflated=True) + 2 * c.occupancy_resolution_m
+        lo, hi = candidates_W[:, :2].min(axis=0) - reach, candidates_W[:, :2].max(axis=0) + reach
+        grid = OccupancyGrid.from_cloud(  # only the cells the candidates' footprints can touch
+            filtered,
+            bounds=(lo, hi),
+            resolution_m=c.occupancy_resolution_m,
+            min_height_m=c.occupancy_min_height_m,
+            max_height_m=c.occupancy_max_height_m,
+        )
+        free = FootprintChecker(grid, self.footprint).are_free(candidates_W)
+        t4 = time.perf_counter()
+        index = int(np.argmax(free)) if free.any() else None
+        order = params.mode_order()[0].numpy()
+        means_W = se2_compose(X_WB, params.means[0].numpy().astype(np.float64))
+        return InferenceResult(
+            X_WB=candidates_W[index if index is not None else 0].copy(),
+            collision_free=index is not None,
+            candidates_tried=len(candidates_W) if index is None else index + 1,
+            weights=params.weights[0].numpy()[order],
+            means_W=means_W[order],
+            covariances=params.covariances()[0].numpy()[order],
+            candidates_W=candidates_W,
+            timing_ms={
+                "filter": 1e3 * (t1 - t0),
+                "forward": 1e3 * (t2 - t1),
+                "sampling": 1e3 * (t3 - t2),
+                "footprint": 1e3 * (t4 - t3),
+                "total": 1e3 * (t4 - t0),
+            },
+        )

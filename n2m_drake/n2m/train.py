@@ -1,0 +1,481 @@
+"""N2M training CLI: an N2MNet on the augmented samples of a rollout directory.
+
+    python -m n2m_drake.n2m.train --task pick --data outputs/n2m_rollouts/pick \\
+        --output_dir outputs/n2m_train [--epochs N] [--max_minutes M] [--encoder point_bert] \\
+        [--pretrained outputs/n2m_pretrain/<run>/encoder.pt] \\
+        [--copy_to artifacts/checkpoints/pick.pt]
+    python -m n2m_drake.n2m.train --resume outputs/n2m_train/<date>/<time>_pick_point_bert_s0
+    python -m n2m_drake.n2m.train --task pick --data <dir> --debug      # seconds
+
+The successful rollouts of ``--data`` are split *by rollout* into train / validation
+(`N2MDataset`, ``--val_fraction``); every kept viewpoint of a rollout is one item, rendered and
+augmented on the fly in a DataLoader worker, which also computes the FPS + kNN grouping, while
+the main process trains (`fitting.fit`: AdamW, warm-up + cosine over the whole run, bf16 autocast
+with the loss in fp32). After every epoch the validation NLL (fixed samples: epoch 0's
+transforms) and the mode-mean errors are measured and the run directory is updated atomically:
+
+``config.json``      everything resolved (model, loss, optimizer, augmentation, data split)
+``metrics.json``     per-epoch train loss terms, validation NLL / errors, times
+``checkpoint_last.pt`` model + optimizer + schedule state (``--resume`` continues from it,
+                     giving the same weights as an uninterrupted run)
+``checkpoint_best.pt`` the epoch with the lowest validation NLL (what `N2MPredictor` loads)
+
+Budget: ``--max_minutes`` (default 15, design §9). After the first epoch the run measures its
+epoch time and, if the planned epochs would not fit, shortens the plan (and the cosine schedule)
+once so the run still anneals within the budget; the budget is also a hard stop.
+The K of the mixture defaults to the task's number of reference poses (2 for close_drawer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from n2m_drake.n2m.data.augment import AugmentConfig
+from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader
+from n2m_drake.n2m.data.render import RenderParams
+from n2m_drake.n2m.encoders import ENCODER_REGISTRY, encoder_config
+from n2m_drake.n2m.fitting import Batch, TrainConfig, fit, make_optimizer
+from n2m_drake.n2m.gmm import GMMHeadConfig, GMMParams
+from n2m_drake.n2m.grouping import FpsConfig, GroupLevel, group_batch
+from n2m_drake.n2m.losses import LossConfig
+from n2m_drake.n2m.model import (
+    ModelConfig,
+    N2MNet,
+    build_model,
+    load_checkpoint,
+    save_checkpoint,
+)
+from n2m_drake.runs import flatten_dict, make_run_dir, write_json
+
+CONFIG = "config.json"
+METRICS = "metrics.json"
+CHECKPOINT_LAST = "checkpoint_last.pt"
+CHECKPOINT_BEST = "checkpoint_best.pt"
+# Sized for ~20 training rollouts x ~100 kept views (~2k items per epoch) at ~40 ms per batch
+# item end to end on 2 cores (render + augment + grouping in the worker, bf16 step in the main
+# process); the budget shortens the plan when the data set is larger or the machine is shared.
+DEFAULT_EPOCHS = 30
+DEBUG = {
+    "epochs": 2,
+    "batch_size": 4,
+    "max_rollouts": 4,
+    "max_items_per_epoch": 8,
+    "num_viewpoints": 12,
+    "num_workers": 0,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Everything a training run depends on (stored as ``config.json``).
+
+    Attributes:
+        task, data: the task name and the rollout directory (its manifest's task must match).
+        model, loss, optim, augment: the N2MNet, loss coefficients, optimizer and
+            augmentation configs (`optim.max_steps` is recomputed from the plan).
+        epochs: planned epochs (may be shortened by the time budget).
+        batch_size, val_fraction, split_seed, seed: data and initialisation settings.
+        max_minutes: time budget (None: unbounded).
+        num_workers: DataLoader workers (0: load in the main process).
+        max_rollouts: use only the first successful rollouts (None: all).
+        max_items_per_epoch: cap the items per epoch (None: every kept viewpoint once).
+        pretrained: encoder weights from `n2m_drake.n2m.pretrain` (None: random init).
+        init_from_labels: start the head at k-means clusters of training labels.
+    """
+
+    task: str
+    data: str
+    model: ModelConfig
+    loss: LossConfig = LossConfig()
+    optim: TrainConfig = TrainConfig()
+    augment: AugmentConfig = AugmentConfig()
+    epochs: int = DEFAULT_EPOCHS
+    batch_size: int = 32
+    val_fraction: float = 0.2
+    split_seed: int = 0
+    seed: int = 0
+    max_minutes: float | None = 15.0
+    num_workers: int = 1
+    max_rollouts: int | None = None
+    max_items_per_epoch: int | None = None
+    pretrained: str | None = None
+    init_from_labels: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["model"] = self.model.to_dict()
+        for name in ("loss", "optim", "augment"):
+            out[name] = dataclasses.asdict(getattr(self, name))
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        data = dict(data)
+        augment = dict(data["augment"])
+        augment["render"] = RenderParams(**augment["render"])
+        return cls(
+            **{
+                **data,
+                "model": ModelConfig.from_dict(data["model"]),
+                "loss": LossConfig(**data["loss"]),
+                "optim": TrainConfig(**data["optim"]),
+                "augment": AugmentConfig(**augment),
+            }
+        )
+
+
+def collate(
+    items: list[dict], levels: tuple[GroupLevel, ...], fps: FpsConfig | None = None
+) -> dict[str, Any]:
+    """Stack dataset items and compute their grouping (numpy, in the loader's worker)."""
+    clouds = torch.stack([item["cloud"] for item in items])
+    return {
+        "points": clouds,
+        "groups": group_batch([c.numpy() for c in clouds], levels, fps or FpsConfig()),
+        "poses": torch.stack([item["label"] for item in items]),
+        "rollout": torch.as_tensor([int(item["rollout"]) for item in items]),
+    }
+
+
+def to_batch(collated: dict[str, Any]) -> Batch:
+    return Batch(
+        points=collated["points"],
+        groups=collated["groups"].to_torch(),
+        poses=collated["poses"],
+    )
+
+
+def _limited(iterable, limit: int | None):
+    for i, item in enumerate(iterable):
+        if limit is not None and i >= limit:
+            return
+        yield item
+
+
+def mode_errors(params: GMMParams, poses: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Position (m) and |θ| (rad) error of the nearest mode mean to each label pose."""
+    d = params.residuals(poses)  # (B, K, 3), θ wrapped
+    pos = torch.linalg.norm(d[..., :2], dim=-1)
+    nearest = pos.argmin(dim=-1)
+    rows = torch.arange(len(poses))
+    return pos[rows, nearest].numpy(), d[rows, nearest, 2].abs().numpy()
+
+
+@torch.inference_mode()
+def validate(model: N2MNet, loader, bf16: bool = True) -> dict[str, float]:
+    """Mean NLL and nearest-mode errors over `loader` (empty loader: NaNs)."""
+    model.eval()
+    nll, pos, yaw = [], [], []
+    for collated in loader:
+        batch = to_batch(collated)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            params = model(batch.points, batch.groups)
+        nll.append(params.nll(batch.poses).numpy())
+        p, y = mode_errors(params, batch.poses)
+        pos.append(p)
+        yaw.append(y)
+    model.train()
+    if not nll:
+        return {"val_nll": math.nan, "val_pos_err_m": math.nan, "val_yaw_err_deg": math.nan}
+    return {
+        "val_nll": float(np.concatenate(nll).mean()),
+        "val_pos_err_m": float(np.median(np.concatenate(pos))),
+        "val_yaw_err_deg": float(np.degrees(np.median(np.concatenate(yaw)))),
+        "val_items": int(sum(len(x) for x in nll)),
+    }
+
+
+def _datasets(config: RunConfig, cache_dir: Path) -> tuple[N2MDataset, N2MDataset]:
+    common = dict(
+        val_fraction=config.val_fraction,
+        split_seed=config.split_seed,
+        config=config.augment,
+        lenient=True,
+        cache_dir=cache_dir,
+        max_rollouts=config.max_rollouts,
+    )
+    train = N2MDataset(config.data, split="train", **common)
+    val = N2MDataset(config.data, split="val", **common)
+    if len(train) == 0:
+        raise ValueError(
+            f"{config.data}: no training items (successful rollouts in the train split: "
+            f"{len(train.rollouts)}); collect more successes"
+        )
+    return train, val
+
+
+def _check_task(config: RunConfig) -> None:
+    manifest = json.loads((Path(config.data) / "manifest.json").read_text())
+    if manifest.get("task") != config.task:
+        raise ValueError(
+            f"{config.data} holds rollouts of task {manifest.get('task')!r}, not {config.task!r}"
+        )
+
+
+def load_pretrained_encoder(model: N2MNet, path: str) -> None:
+    """Copy encoder weights saved by `n2m.pretrain` into `model` (configs must match)."""
+    from n2m_drake.n2m.pretrain import load_pretrained
+
+    state, encoder_cfg = load_pretrained(path)
+    if encoder_cfg != model.encoder.config:
+        raise ValueError(
+            f"{path}: pretrained encoder config {encoder_cfg} differs from the model's "
+            f"{model.encoder.config}"
+        )
+    model.encoder.load_state_dict(state, strict=True)
+
+
+def train(
+    config: RunConfig,
+    run_dir: Path,
+    *,
+    progress: bool = True,
+    resume: bool = False,
+    stop_after_epochs: int | None = None,
+):
+    """Train (or resume) the run in `run_dir`; returns the final metrics dict.
+
+    `stop_after_epochs` ends this call after that many epochs (the run stays resumable),
+    as a kill between epochs would."""
+    from tqdm import tqdm
+
+    _check_task(config)
+    torch.manual_seed(config.seed)
+    train_ds, val_ds = _datasets(config, run_dir.parent.parent / "viewpoint_cache")
+    model = build_model(config.model, seed=config.seed)
+    levels = model.grouping_levels()
+    collate_fn = functools.partial(collate, levels=levels)
+    items_per_epoch = len(train_ds)
+    if config.max_items_per_epoch is not None:
+        items_per_epoch = min(items_per_epoch, config.max_items_per_epoch)
+    steps_per_epoch = max(1, items_per_epoch // config.batch_size)
+    planned_epochs = config.epochs
+    history: list[dict[str, Any]] = []
+    best_nll = math.inf
+    step = 0
+    start_epoch = 0
+    train_seconds = 0.0
+    optimizer = make_optimizer(model, config.optim)
+    if resume:
+        loaded = load_checkpoint(run_dir / CHECKPOINT_LAST, expected_config=config.model)
+        model.load_state_dict(loaded.model.state_dict())
+        state = loaded.extra
+        optimizer.load_state_dict(state["optimizer"])
+        step, start_epoch = int(state["step"]), int(state["epoch"]) + 1
+        planned_epochs = int(state["planned_epochs"])
+        history = list(json.loads((run_dir / METRICS).read_text())["history"])[:start_epoch]
+        best_nll = min([h["val_nll"] for h in history if math.isfinite(h["val_nll"])] + [math.inf])
+        train_seconds = float(state["train_seconds"])
+    else:
+        if config.pretrained:
+            load_pretrained_encoder(model, config.pretrained)
+        if config.init_from_labels and len(train_ds.rollouts) >= config.model.head.num_components:
+            model.head.initialize_from_poses(_sample_labels(train_ds, seed=config.seed))
+    val_ds.set_epoch(0)
+    val_loader = make_dataloader(
+        val_ds, batch_size=config.batch_size, shuffle=False, collate_fn=collate_fn
+    )
+    budget_s = config.max_minutes * 60.0 if config.max_minutes else None
+    print(
+        f"n2m.train: {len(train_ds.rollouts)} train / {len(val_ds.rollouts)} val rollouts, "
+        f"{len(train_ds)} / {len(val_ds)} items, {steps_per_epoch} steps per epoch, "
+        f"{planned_epochs} epochs planned -> {run_dir}",
+        flush=True,
+    )
+    epoch = start_epoch
+    while epoch < planned_epochs:
+        t0 = time.perf_counter()
+        train_ds.set_epoch(epoch)
+        loader = make_dataloader(
+            train_ds,
+            batch_size=config.batch_size,
+            shuffle=True,
+            num_workers=config.num_workers,
+            seed=config.seed * 1_000_003 + epoch,
+            drop_last=len(train_ds) >= config.batch_size,
+            collate_fn=collate_fn,
+        )
+        batches = (to_batch(c) for c in _limited(loader, steps_per_epoch))
+        if progress:
+            batches = tqdm(batches, total=steps_per_epoch, desc=f"epoch {epoch}", leave=False)
+        optim = dataclasses.replace(config.optim, max_steps=planned_epochs * steps_per_epoch)
+        result = fit(model, batches, config.loss, optim, optimizer, start_step=step)
+        step += result.steps
+        val = validate(model, val_loader, config.optim.bf16_autocast)
+        epoch_s = time.perf_counter() - t0
+        train_seconds += epoch_s
+        means = {k: float(np.mean([h[k] for h in result.history])) for k in result.history[0]}
+        record = {
+            "epoch": epoch,
+            "step": step,
+            "train_loss": means["loss"],
+            "train_nll": means["nll"],
+            "lr": result.history[-1]["lr"],
+            "skipped_steps": result.skipped_steps,
+            "epoch_s": epoch_s,
+            **val,
+        }
+        history.append(record)
+        if epoch == start_epoch == 0 and budget_s is not None:
+            affordable = max(1, int(budget_s // max(epoch_s, 1e-6)))
+            if affordable < planned_epochs:
+                print(f"n2m.train: budget fits {affordable} of {planned_epochs} epochs", flush=True)
+                planned_epochs = affordable
+        extra = {
+            "task": config.task,
+            "epoch": epoch,
+            "step": step,
+            "planned_epochs": planned_epochs,
+            "train_seconds": train_seconds,
+            "optimizer": optimizer.state_dict(),
+            "augment": dataclasses.asdict(config.augment),
+            "val_nll": val["val_nll"],
+        }
+        improved = math.isfinite(val["val_nll"]) and val["val_nll"] < best_nll
+        no_val = not math.isfinite(val["val_nll"])
+        if improved or no_val:
+            best_nll = val["val_nll"] if improved else best_nll
+            best_extra = {k: v for k, v in extra.items() if k != "optimizer"}
+            save_checkpoint(run_dir / CHECKPOINT_BEST, model, config.model, best_extra)
+        save_checkpoint(run_dir / CHECKPOINT_LAST, model, config.model, extra)
+        metrics = _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds)
+        write_json(run_dir / METRICS, metrics)
+        print(
+            f"epoch {epoch}: loss {record['train_loss']:.3f} val_nll {val['val_nll']:.3f} "
+            f"pos {val['val_pos_err_m']:.3f} m yaw {val['val_yaw_err_deg']:.1f} deg "
+            f"({epoch_s:.0f} s)",
+            flush=True,
+        )
+        epoch += 1
+        if stop_after_epochs is not None and epoch - start_epoch >= stop_after_epochs:
+            break
+        if budget_s is not None and train_seconds >= budget_s and epoch < planned_epochs:
+            print("n2m.train: time budget spent, stopping", flush=True)
+            break
+    return _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds)
+
+
+def _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds) -> dict:
+    return {
+        "history": history,
+        "epochs_done": len(history),
+        "planned_epochs": planned_epochs,
+        "train_seconds": train_seconds,
+        "best_val_nll": best_nll if math.isfinite(best_nll) else None,
+        "train_rollouts": train_ds.rollout_indices,
+        "val_rollouts": val_ds.rollout_indices,
+        "skipped_rollout_files": train_ds.errors + val_ds.errors,
+    }
+
+
+def _sample_labels(dataset: N2MDataset, seed: int, num: int = 256) -> np.ndarray:
+    """Labels (in the sample frame) of up to `num` items, for the head's k-means start."""
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(len(dataset), min(num, len(dataset)), replace=False)
+    return np.stack([dataset[int(i)]["label"].numpy() for i in picks]).astype(np.float64)
+
+
+def default_num_components(task: str) -> int:
+    """K = the task's number of reference poses (modes)."""
+    from n2m_drake.tasks import make_task
+
+    return int(getattr(make_task(task), "num_modes", 1))
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m n2m_drake.n2m.train",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--task")
+    parser.add_argument("--data", help="rollout directory (n2m.data.collect output)")
+    parser.add_argument("--output_dir", default="outputs/n2m_train", help="root of run dirs")
+    parser.add_argument("--encoder", default="point_bert", choices=sorted(ENCODER_REGISTRY))
+    parser.add_argument("--num_components", type=int, help="K (default: the task's modes)")
+    parser.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS)
+    parser.add_argument("--max_minutes", type=float, default=15.0, help="<= 0: no limit")
+    parser.add_argument("--batch_size", type=int, default=32)
+    parser.add_argument("--lr", type=float, default=TrainConfig.lr)
+    parser.add_argument("--num_viewpoints", type=int, default=AugmentConfig.num_viewpoints)
+    parser.add_argument("--val_fraction", type=float, default=0.2)
+    parser.add_argument("--max_rollouts", type=int, help="use the first N successful rollouts")
+    parser.add_argument("--num_workers", type=int, default=1)
+    parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--copy_to", type=Path, help="also copy the best checkpoint here")
+    parser.add_argument("--debug", action="store_true", help="tiny run, finishes in seconds")
+    parser.add_argument("--no_progress", action="store_true")
+    parser.add_argument("--resume", type=Path, help="run directory to continue")
+    args = parser.parse_args(argv)
+    if args.resume is None and (args.task is None or args.data is None):
+        parser.error("--task and --data are required (unless --resume)")
+    return args
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    k = args.num_components or default_num_components(args.task)
+    debug = DEBUG if args.debug else {}
+    return RunConfig(
+        task=args.task,
+        data=str(args.data),
+        model=ModelConfig(encoder=encoder_config(args.encoder), head=GMMHeadConfig(k)),
+        optim=TrainConfig(lr=args.lr, warmup_steps=2 if args.debug else 50),
+        augment=AugmentConfig(
+            num_viewpoints=debug.get("num_viewpoints", args.num_viewpoints), seed=args.seed
+        ),
+        epochs=debug.get("epochs", args.epochs),
+        batch_size=debug.get("batch_size", args.batch_size),
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        max_minutes=args.max_minutes if args.max_minutes and args.max_minutes > 0 else None,
+        num_workers=debug.get("num_workers", args.num_workers),
+        max_rollouts=debug.get("max_rollouts", args.max_rollouts),
+        max_items_per_epoch=debug.get("max_items_per_epoch"),
+        pretrained=args.pretrained,
+    )
+
+
+def main(argv: list[str] | None = None) -> Path:
+    args = parse_args(argv)
+    if args.resume is not None:
+        run_dir = args.resume
+        if not (run_dir / CONFIG).is_file() or not (run_dir / CHECKPOINT_LAST).is_file():
+            raise SystemExit(f"--resume: {run_dir} has no {CONFIG} / {CHECKPOINT_LAST}")
+        config = RunConfig.from_dict(json.loads((run_dir / CONFIG).read_text()))
+        stored = flatten_dict(json.loads((run_dir / CONFIG).read_text()))
+        if stored != flatten_dict(json.loads(json.dumps(config.to_dict()))):
+            raise SystemExit(f"--resume: {run_dir / CONFIG} does not round-trip")
+        resume = True
+    else:
+        config = config_from_args(args)
+        label = config.model.encoder.name + ("_debug" if args.debug else "")
+        run_dir = make_run_dir(args.output_dir, config.task, label, config.seed)
+        write_json(run_dir / CONFIG, config.to_dict())
+        resume = False
+    metrics = train(config, run_dir, progress=not args.no_progress, resume=resume)
+    if args.copy_to is not None:
+        args.copy_to.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.copy_to.with_name(f".{args.copy_to.name}.tmp")
+        shutil.copyfile(run_dir / CHECKPOINT_BEST, tmp)
+        tmp.replace(args.copy_to)
+        write_json(args.copy_to.with_suffix(".metrics.json"), metrics)
+        write_json(args.copy_to.with_suffix(".config.json"), config.to_dict())
+    print(f"n2m.train: best val NLL {metrics['best_val_nll']} -> {run_dir}", flush=True)
+    return run_dir
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)

@@ -1,0 +1,71 @@
+"""The N2M predictor: the learned pose preference of the manipulation policy (design §5).
+
+A thin adapter from the predictor interface to `n2m.inference.N2MInference`; it reads only
+the observation's cloud and base pose (no target hint, no ground truth).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from n2m_drake.n2m.inference import InferenceConfig, N2MInference
+from n2m_drake.n2m.model import load_checkpoint
+from n2m_drake.predictors.base import Observation, PosePrediction
+from n2m_drake.predictors.config import N2M
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def resolve_checkpoint(path: str) -> Path:
+    """A checkpoint path as the scenario gives it: absolute, or relative to the repo root."""
+    p = Path(path)
+    return p if p.is_absolute() else REPO_ROOT / p
+
+
+class N2MPredictor:
+    """Loads an `n2m.train` checkpoint and predicts with it.
+
+    The checkpoint's training task (stored in it) must match ``task`` when both are known:
+    a pick checkpoint asked to place the robot for close_drawer is a configuration error.
+    """
+
+    name = "n2m"
+
+    def __init__(self, config: N2M, task: str | None = None, **_context) -> None:
+        if not config.checkpoint:
+            raise ValueError("N2MPredictor needs config.checkpoint")
+        self.config = config
+        path = resolve_checkpoint(config.checkpoint)
+        loaded = load_checkpoint(path)
+        trained_for = loaded.extra.get("task")
+        if task is not None and trained_for is not None and trained_for != task:
+            raise ValueError(f"{path} was trained for task {trained_for!r}, not {task!r}")
+        augment = loaded.extra.get("augment", {})
+        inference = InferenceConfig(
+            voxel_m=augment.get("voxel_m", InferenceConfig.voxel_m),
+            num_points=augment.get("num_points", InferenceConfig.num_points),
+            num_samples=config.num_samples,
+            seed=config.seed,
+        )
+        self.checkpoint = path
+        self.inference = N2MInference(loaded.model, inference)
+
+    def predict(self, observation: Observation) -> PosePrediction:
+        t0 = time.perf_counter()
+        result = self.inference.predict(observation.cloud, observation.X_WB)
+        return PosePrediction(
+            X_WB=result.X_WB if result.collision_free else None,
+            collision_free=result.collision_free,
+            candidates_tried=result.candidates_tried,
+            time_s=time.perf_counter() - t0,
+            diagnostics={
+                "weights": result.weights,
+                "means_W": result.means_W,
+                "covariances": result.covariances,
+                "timing_ms": result.timing_ms,
+                "best_mode_W": np.asarray(result.means_W[0]),
+            },
+        )

@@ -1,0 +1,126 @@
+"""N2M inference, the N2MPredictor and its LeafSystem adapter, on synthetic scenes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from pydrake.systems.framework import DiagramBuilder
+
+from n2m_drake.n2m.data.augment import AugmentConfig
+from n2m_drake.n2m.encoders import PointNetConfig
+from n2m_drake.n2m.gmm import GMMHeadConfig
+from n2m_drake.n2m.inference import InferenceConfig, N2MInference
+from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
+from n2m_drake.perception.cloud import PointCloudXYZRGB
+from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
+from n2m_drake.predictors import make_predictor
+from n2m_drake.predictors.base import Observation
+from n2m_drake.predictors.config import N2M
+from n2m_drake.predictors.system import PredictorSystem
+
+CONFIG = ModelConfig(
+    encoder=PointNetConfig(num_points=256, dims=(32, 64)),
+    head=GMMHeadConfig(hidden_dims=(64,), init_std=(0.4, 0.4, 0.3)),
+)
+X_WB = np.array([1.3, 0.0, 0.0])
+
+
+def model_aiming_at(pose_B, seed=0):
+    """A model whose mixture (before training) sits at `pose_B` in the base frame."""
+    model = build_model(CONFIG, seed=seed)
+    model.head.initialize_from_poses(np.asarray(pose_B, dtype=float)[None].repeat(4, 0))
+    model.head.s0_diag.copy_(torch.log(torch.tensor([0.4, 0.4, 0.3]) ** 2))
+    return model
+
+
+def independent_free(cloud, pose) -> bool:
+    grid = OccupancyGrid.from_cloud(cloud, resolution_m=0.02)
+    return bool(FootprintChecker(grid, Footprint()).are_free(np.asarray(pose)[None])[0])
+
+
+def test_mode_mean_first_when_free(scene):
+    cloud, *_ = scene
+    inference = N2MInference(model_aiming_at([-0.3, 0.2, 0.1]), InferenceConfig(num_points=2048))
+    result = inference.predict(cloud, X_WB)
+    assert result.collision_free and result.candidates_tried == 1
+    np.testing.assert_allclose(result.X_WB, result.means_W[0], atol=1e-6)
+    assert result.means_W[0] == pytest.approx([1.0, 0.2, 0.1], abs=0.05)  # world = X_WB ∘ mean
+    assert set(result.timing_ms) == {"filter", "forward", "sampling", "footprint", "total"}
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sampler_never_returns_a_colliding_footprint(scene, seed):
+    cloud, *_ = scene
+    # Mean under the table (world x ≈ 2.0): it collides, so samples must be searched.
+    inference = N2MInference(
+        model_aiming_at([0.7, 0.0, 0.0], seed), InferenceConfig(num_points=2048, seed=seed)
+    )
+    result = inference.predict(cloud, X_WB)
+    assert not independent_free(cloud, result.candidates_W[0])
+    assert result.collision_free and result.candidates_tried > 1
+    assert independent_free(cloud, result.X_WB)
+    for pose in result.candidates_W[: result.candidates_tried - 1]:
+        assert not independent_free(cloud, pose)
+
+
+def test_no_free_candidate_is_reported(scene):
+    cloud, *_ = scene
+    xs, ys = np.meshgrid(np.arange(-4, 4, 0.02), np.arange(-4, 4, 0.02))
+    clutter = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.5)])
+    blocked = PointCloudXYZRGB.concatenate(
+        [cloud, PointCloudXYZRGB(clutter.astype(np.float32), np.zeros_like(clutter, np.uint8))]
+    )
+    inference = N2MInference(model_aiming_at([0.0, 0.0, 0.0]), InferenceConfig(num_points=2048))
+    result = inference.predict(blocked, X_WB)
+    assert not result.collision_free
+    assert result.candidates_tried == len(result.candidates_W) == 1 + 100
+
+
+def test_same_input_same_pose_and_empty_cloud_error(scene):
+    cloud, *_ = scene
+    inference = N2MInference(model_aiming_at([0.7, 0.0, 0.0]), InferenceConfig(num_points=2048))
+    a, b = inference.predict(cloud, X_WB), inference.predict(cloud, X_WB)
+    np.testing.assert_array_equal(a.X_WB, b.X_WB)
+    with pytest.raises(ValueError, match="empty"):
+        inference.predict(PointCloudXYZRGB.empty(), X_WB)
+
+
+def write_checkpoint(path, task="synthetic", model=None):
+    model = model or model_aiming_at([0.7, 0.0, 0.0])
+    augment = dataclasses.asdict(AugmentConfig(num_points=2048))
+    save_checkpoint(path, model, CONFIG, {"task": task, "augment": augment})
+    return model
+
+
+def test_predictor_matches_inference_and_checks_the_task(tmp_path, scene):
+    cloud, *_ = scene
+    model = write_checkpoint(tmp_path / "n2m.pt")
+    predictor = make_predictor(N2M(checkpoint=str(tmp_path / "n2m.pt")), task="synthetic")
+    prediction = predictor.predict(Observation(cloud, X_WB))
+    expected = N2MInference(model, InferenceConfig(num_points=2048)).predict(cloud, X_WB)
+    np.testing.assert_allclose(prediction.X_WB, expected.X_WB, atol=1e-9)
+    assert prediction.collision_free and prediction.candidates_tried == expected.candidates_tried
+    with pytest.raises(ValueError, match="trained for task 'synthetic', not 'pick'"):
+        make_predictor(N2M(checkpoint=str(tmp_path / "n2m.pt")), task="pick")
+    with pytest.raises(FileNotFoundError):
+        make_predictor(N2M(checkpoint=str(tmp_path / "missing.pt")))
+
+
+def test_leaf_system_outputs_the_plain_predictors_pose(tmp_path, scene):
+    cloud, *_ = scene
+    write_checkpoint(tmp_path / "n2m.pt")
+    predictor = make_predictor(N2M(checkpoint=str(tmp_path / "n2m.pt")))
+    builder = DiagramBuilder()
+    system = builder.AddSystem(PredictorSystem(predictor))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    sub = system.GetMyContextFromRoot(context)
+    system.GetInputPort("point_cloud").FixValue(sub, cloud.to_drake())
+    system.GetInputPort("base.pose_measured").FixValue(sub, X_WB)
+    pose = system.GetOutputPort("target_pose").Eval(sub)
+    # The Drake cloud stores float32 xyz, as the plain cloud does: the same pose.
+    plain = predictor.predict(Observation(PointCloudXYZRGB.from_drake(cloud.to_drake()), X_WB))
+    np.testing.assert_allclose(pose, plain.X_WB, atol=1e-9)
+    prediction = system.GetOutputPort("prediction").Eval(sub)
+    assert prediction.collision_free and "timing_ms" in prediction.diagnostics

@@ -1,0 +1,153 @@
+"""The N2M training CLI and Point-MAE pretraining, on synthetic rollouts (no Drake)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from n2m_drake.n2m import pretrain as pretrain_module
+from n2m_drake.n2m import train as train_module
+from n2m_drake.n2m.data.augment import AugmentConfig
+from n2m_drake.n2m.encoders import PointNetConfig, encoder_config
+from n2m_drake.n2m.fitting import TrainConfig
+from n2m_drake.n2m.gmm import GMMHeadConfig
+from n2m_drake.n2m.model import ModelConfig, load_checkpoint
+
+SMALL = ModelConfig(
+    encoder=PointNetConfig(num_points=256, dims=(32, 64)), head=GMMHeadConfig(hidden_dims=(64,))
+)
+
+
+def small_config(data, **overrides) -> train_module.RunConfig:
+    values = dict(
+        task="synthetic",
+        data=str(data),
+        model=SMALL,
+        optim=TrainConfig(lr=3e-3, warmup_steps=2),
+        augment=AugmentConfig(num_viewpoints=12, num_points=1024),
+        epochs=3,
+        batch_size=4,
+        max_items_per_epoch=16,
+        num_workers=0,
+        max_minutes=None,
+    )
+    values.update(overrides)
+    return train_module.RunConfig(**values)
+
+
+def test_debug_cli_writes_a_complete_run_dir(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 4)
+    run_dir = train_module.main(
+        ["--task", "synthetic", "--data", str(tmp_path / "data"), "--num_components", "1",
+         "--output_dir", str(tmp_path / "runs"), "--debug", "--no_progress"]
+    )  # fmt: skip
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["epochs_done"] == 2
+    assert set(metrics["train_rollouts"]).isdisjoint(metrics["val_rollouts"])
+    assert all(math.isfinite(h["val_nll"]) for h in metrics["history"])
+    config = json.loads((run_dir / "config.json").read_text())
+    assert json.loads(json.dumps(train_module.RunConfig.from_dict(config).to_dict())) == config
+    best = load_checkpoint(run_dir / "checkpoint_best.pt")
+    assert best.extra["task"] == "synthetic"
+    assert best.extra["val_nll"] == pytest.approx(metrics["best_val_nll"])
+
+
+def test_task_must_match_the_data(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 3)
+    with pytest.raises(ValueError, match="task 'synthetic', not 'pick'"):
+        train_module.train(small_config(tmp_path / "data", task="pick"), tmp_path / "r" / "d" / "x")
+
+
+def test_no_successes_is_a_clear_error(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 2, fail_every=1)
+    with pytest.raises(ValueError, match="no training items"):
+        train_module.train(small_config(tmp_path / "data"), tmp_path / "r" / "d" / "x")
+
+
+def test_resume_gives_the_uninterrupted_weights(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 4)
+    config = small_config(tmp_path / "data")
+    full, part = tmp_path / "o" / "d" / "full", tmp_path / "o" / "d" / "part"
+    for d in (full, part):
+        d.mkdir(parents=True)
+    train_module.train(config, full, progress=False)
+    train_module.train(config, part, progress=False, stop_after_epochs=1)
+    assert json.loads((part / "metrics.json").read_text())["epochs_done"] == 1
+    train_module.train(config, part, progress=False, resume=True)
+    a = load_checkpoint(full / "checkpoint_last.pt")
+    b = load_checkpoint(part / "checkpoint_last.pt")
+    for k, v in a.model.state_dict().items():
+        torch.testing.assert_close(b.model.state_dict()[k], v, rtol=0, atol=0)
+    history_a = json.loads((full / "metrics.json").read_text())["history"]
+    history_b = json.loads((part / "metrics.json").read_text())["history"]
+    assert [h["val_nll"] for h in history_a] == [h["val_nll"] for h in history_b]
+
+
+def test_training_lowers_the_validation_nll(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 5)
+    config = small_config(tmp_path / "data", epochs=8, max_items_per_epoch=32)
+    run = tmp_path / "o" / "d" / "r"
+    run.mkdir(parents=True)
+    metrics = train_module.train(config, run, progress=False)
+    nll = [h["val_nll"] for h in metrics["history"]]
+    assert nll[-1] < nll[0] - 1.0
+
+
+def test_chamfer_distance():
+    rng = np.random.default_rng(0)
+    a = torch.from_numpy(rng.normal(size=(2, 16, 3)))
+    assert float(pretrain_module.chamfer_l2(a, a[:, torch.randperm(16)])) == pytest.approx(0.0)
+    b = a + torch.tensor([0.1, 0.0, 0.0], dtype=a.dtype)
+    assert float(pretrain_module.chamfer_l2(a, b)) == pytest.approx(
+        float(pretrain_module.chamfer_l2(b, a))
+    )
+    assert float(pretrain_module.chamfer_l2(a, b)) > 0
+
+
+def test_pretraining_lowers_reconstruction_and_feeds_training(
+    tmp_path, rollout_factory, monkeypatch
+):
+    rollout_factory(tmp_path / "data", 3)
+    encoder = encoder_config("point_bert", num_groups=16, group_size=16, dim=32, depth=1,
+                             num_heads=2, tokenizer_dims=(16, 32, 32))  # fmt: skip
+    run = tmp_path / "pre"
+    run.mkdir()
+    metrics = pretrain_module.pretrain(
+        [str(tmp_path / "data")],
+        run,
+        encoder_cfg=encoder,
+        augment=AugmentConfig(num_viewpoints=12, num_points=1024),
+        optim=TrainConfig(lr=3e-3, warmup_steps=2),
+        epochs=6,
+        batch_size=4,
+        max_items_per_epoch=16,
+        max_minutes=None,
+        num_workers=0,
+        progress=False,
+    )
+    chamfer = [h["chamfer"] for h in metrics["history"]]
+    assert chamfer[-1] < 0.8 * chamfer[0]
+    state, loaded_cfg = pretrain_module.load_pretrained(run / "encoder.pt")
+    assert loaded_cfg == encoder
+    model_cfg = ModelConfig(encoder=encoder, head=GMMHeadConfig(hidden_dims=(32,)))
+    config = small_config(tmp_path / "data", model=model_cfg, epochs=1,
+                          pretrained=str(run / "encoder.pt"))  # fmt: skip
+    out = tmp_path / "o" / "d" / "r"
+    out.mkdir(parents=True)
+    seen = {}
+    original = train_module.load_pretrained_encoder
+
+    def spy(model, path):
+        original(model, path)
+        seen.update({k: v.clone() for k, v in model.encoder.state_dict().items()})
+
+    monkeypatch.setattr(train_module, "load_pretrained_encoder", spy)
+    train_module.train(config, out, progress=False, stop_after_epochs=1)
+    monkeypatch.undo()
+    for k, v in state.items():
+        torch.testing.assert_close(seen[k], v)
+    bad = small_config(tmp_path / "data", pretrained=str(run / "encoder.pt"))  # pointnet model
+    with pytest.raises(ValueError, match="pretrained encoder config"):
+        train_module.train(bad, out, progress=False)
