@@ -99,6 +99,12 @@ def bench_n2m_model() -> dict:
     return bench_n2m_forward()
 
 
+def bench_n2m() -> dict:
+    from n2m_drake.n2m.bench import bench_n2m_inference
+
+    return bench_n2m_inference()
+
+
 def bench_augment() -> dict:
     from n2m_drake.n2m.data.augment import bench_augment as run
 
@@ -117,6 +123,7 @@ SECTIONS: dict[str, Callable[[], dict]] = {
     "perception": bench_perception,
     "augment": bench_augment,
     "n2m_model": bench_n2m_model,
+    "n2m": bench_n2m,
     "predictors": bench_predictors,
 }
 

@@ -117,3 +117,62 @@ def bench_n2m_forward(
         }
     finally:
         torch.set_num_threads(previous_threads)
+
+
+DEFAULT_CHECKPOINT = "artifacts/checkpoints/pick.pt"
+
+
+def bench_n2m_inference(
+    checkpoint: str | None = DEFAULT_CHECKPOINT,
+    repeats: int = 50,
+    num_threads: int = 1,
+    seeds: tuple[int, ...] = (0, 1),
+    poses_per_scene: int = 2,
+) -> dict:
+    """End-to-end N2M inference on head-camera clouds of pick scenes (design §9: ≤ 15 ms).
+
+    The clouds are single head-camera captures (what the station's predictor port carries)
+    at task-area poses of seeded pick scenes; each of `repeats` predictions cycles through
+    them. Keys: `inference_ms_median` / `_p90` (total) and `<stage>_ms_median` for the stages
+    filter, forward (grouping + network), sampling, footprint; `checkpoint` (None: an untrained
+    default model, same cost), `collision_free_fraction`, `num_points_in_median`.
+    """
+    from pathlib import Path
+
+    from n2m_drake.n2m.inference import N2MInference
+    from n2m_drake.predictors.bench import pick_scene, task_area_poses
+
+    repo = Path(__file__).resolve().parents[2]
+    path = repo / checkpoint if checkpoint else None
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    try:
+        if path is not None and path.is_file():
+            inference = N2MInference.from_checkpoint(path)
+        else:
+            inference, checkpoint = N2MInference(build_model(ModelConfig())), None
+        observations = []
+        for seed in seeds:
+            _, station, context, reference, p_target = pick_scene(seed)
+            for nav in task_area_poses(reference, p_target, seed, poses_per_scene):
+                station.set_base_pose(context, nav)
+                observations.append((station.capture_cloud(context), np.asarray(nav)))
+        inference.predict(*observations[0])  # warm-up
+        results = [inference.predict(*observations[i % len(observations)]) for i in range(repeats)]
+        out = {
+            "inference_ms_median": statistics.median(r.timing_ms["total"] for r in results),
+            "inference_ms_p90": _p90([r.timing_ms["total"] for r in results]),
+        }
+        for stage in ("filter", "forward", "sampling", "footprint"):
+            out[f"{stage}_ms_median"] = statistics.median(r.timing_ms[stage] for r in results)
+        out.update(
+            checkpoint=checkpoint,
+            repeats=repeats,
+            num_threads=num_threads,
+            num_observations=len(observations),
+            num_points_in_median=statistics.median(len(o[0]) for o in observations),
+            collision_free_fraction=float(np.mean([r.collision_free for r in results])),
+        )
+        return out
+    finally:
+        torch.set_num_threads(previous_threads)

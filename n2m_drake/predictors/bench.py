@@ -3,8 +3,9 @@
 ``bench_predictors(num=20)`` is the ``predictors`` section of ``python -m n2m_drake.bench``:
 mean ± std wall time (keys ``<name>_s_mean`` / ``<name>_s_std``) of each predictor over
 ``num`` predictions that cycle through pick observations — stitched scene clouds captured
-at task-area poses of a few seeded scenes. Mobi-π, seconds per prediction, runs
-``mobipi_num`` times.
+at task-area poses of a few seeded scenes (N2M, when its pick checkpoint is shipped, gets the
+head camera's single view at the same poses: its runtime input). Mobi-π, seconds per
+prediction, runs ``mobipi_num`` times.
 
 ``reachability_validation(seeds)`` measures, per pick scene, the fraction of task-area
 poses the reachability predictor judges feasible, and how often the scripted expert
@@ -24,6 +25,7 @@ import numpy as np
 from n2m_drake.predictors.reach_targets import reach_targets
 
 DEMOS = Path(__file__).resolve().parents[2] / "outputs" / "demos" / "pick"
+N2M_CHECKPOINT = Path(__file__).resolve().parents[2] / "artifacts" / "checkpoints" / "pick.pt"
 SCENE_SEEDS = (0, 1)
 POSES_PER_SCENE = 2
 
@@ -82,15 +84,18 @@ def _stats(name: str, times: list[float]) -> dict:
 def bench_predictors(num: int = 20, mobipi_num: int = 3) -> dict:
     """Wall time per prediction of every baseline on the same pick observations."""
     from n2m_drake.predictors import make_predictor
-    from n2m_drake.predictors.config import Heuristic, MobiPi, Oracle, Reachability, Stay
+    from n2m_drake.predictors.base import Observation
+    from n2m_drake.predictors.config import N2M, Heuristic, MobiPi, Oracle, Reachability, Stay
     from n2m_drake.predictors.mobipi import PatchStatistics, make_station_renderer
 
-    scenes = []
+    scenes, head_views = [], []
     for seed in SCENE_SEEDS:
         _, station, context, reference, p_target = pick_scene(seed)
         for nav in task_area_poses(reference, p_target, seed, POSES_PER_SCENE):
             obs = observe(station, context, nav, p_target, reference)
             scenes.append((obs, make_station_renderer(station, context)))
+            # N2M reads the head camera's single view (the station's predictor input).
+            head_views.append(Observation(station.capture_cloud(context), np.asarray(nav)))
     out = {"num_observations": len(scenes), "num_predictions": num}
     simple = {
         "stay": make_predictor(Stay()),
@@ -99,12 +104,17 @@ def bench_predictors(num: int = 20, mobipi_num: int = 3) -> dict:
         "reachability": make_predictor(Reachability(), task="pick"),
         "reachability_best": make_predictor(Reachability(mode="best"), task="pick"),
     }
+    observations = {name: [obs for obs, _ in scenes] for name in simple}
+    if N2M_CHECKPOINT.is_file():
+        simple["n2m"] = make_predictor(N2M(checkpoint=str(N2M_CHECKPOINT)), task="pick")
+        observations["n2m"] = head_views
     for name, predictor in simple.items():
-        predictor.predict(scenes[0][0])  # warm-up (caches, lazy imports)
+        views = observations[name]
+        predictor.predict(views[0])  # warm-up (caches, lazy imports)
         times, feasible = [], []
         for i in range(num):
             t = time.perf_counter()
-            prediction = predictor.predict(scenes[i % len(scenes)][0])
+            prediction = predictor.predict(views[i % len(views)])
             times.append(time.perf_counter() - t)
             feasible.append(prediction.diagnostics.get("fraction_feasible", np.nan))
         out.update(_stats(name, times))

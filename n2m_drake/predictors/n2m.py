@@ -15,6 +15,7 @@ from n2m_drake.n2m.inference import InferenceConfig, N2MInference
 from n2m_drake.n2m.model import load_checkpoint
 from n2m_drake.predictors.base import Observation, PosePrediction
 from n2m_drake.predictors.config import N2M
+from n2m_drake.tasks import stages
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -28,8 +29,9 @@ def resolve_checkpoint(path: str) -> Path:
 class N2MPredictor:
     """Loads an `n2m.train` checkpoint and predicts with it.
 
-    The checkpoint's training task (stored in it) must match ``task`` when both are known:
-    a pick checkpoint asked to place the robot for close_drawer is a configuration error.
+    The checkpoint's training task (stored in it) must be ``task`` or one of its stages when
+    both are known: a pick checkpoint asked to place the robot for close_drawer is a
+    configuration error, for pick_drop it serves the pick stage.
     """
 
     name = "n2m"
@@ -41,7 +43,7 @@ class N2MPredictor:
         path = resolve_checkpoint(config.checkpoint)
         loaded = load_checkpoint(path)
         trained_for = loaded.extra.get("task")
-        if task is not None and trained_for is not None and trained_for != task:
+        if task is not None and trained_for is not None and trained_for not in stages(task):
             raise ValueError(f"{path} was trained for task {trained_for!r}, not {task!r}")
         augment = loaded.extra.get("augment", {})
         inference = InferenceConfig(

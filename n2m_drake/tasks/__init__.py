@@ -32,6 +32,15 @@ def _close_door():
 _TASKS = {"pick": _pick, "drop": _drop, "close_drawer": _close_drawer, "close_door": _close_door}
 
 
+# Sequences of manipulation tasks (the scenario task names them; each stage is a task above).
+SEQUENCES = {"pick_drop": ("pick", "drop")}
+
+
+def stages(name: str) -> tuple[str, ...]:
+    """The manipulation tasks a scenario task runs: its stages, or the task itself."""
+    return SEQUENCES.get(name, (name,))
+
+
 def task_names() -> list[str]:
     return sorted(_TASKS)
 

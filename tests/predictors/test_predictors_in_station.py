@@ -27,6 +27,16 @@ def _fake_demos(root):
     return root
 
 
+def _tiny_n2m_checkpoint(path):
+    from n2m_drake.n2m.encoders import PointNetConfig
+    from n2m_drake.n2m.gmm import GMMHeadConfig
+    from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
+
+    config = ModelConfig(PointNetConfig(num_points=256, dims=(32, 64)), GMMHeadConfig(hidden_dims=(64,)))
+    save_checkpoint(path, build_model(config), config, {"task": "pick"})
+    return path
+
+
 @pytest.mark.parametrize(
     "tag",
     [
@@ -35,10 +45,12 @@ def _fake_demos(root):
         "!Heuristic {}",
         "!Reachability {num_samples: 64}",
         "!MobiPi {num_initial: 4, num_iterations: 4, batch_size: 4, demos: DEMOS}",
+        "!N2M {checkpoint: CHECKPOINT}",
     ],
 )
 def test_tag_builds_in_station_and_predicts_in_region(tag, tmp_path):
     tag = tag.replace("DEMOS", str(_fake_demos(tmp_path / "demos")))
+    tag = tag.replace("CHECKPOINT", str(_tiny_n2m_checkpoint(tmp_path / "n2m.pt")))
     # Render the head camera on demand so the cloud exists at t = 0.
     scenario = load_scenario(
         filename="diagrams/pick.yaml",
@@ -64,5 +76,11 @@ def test_tag_builds_in_station_and_predicts_in_region(tag, tmp_path):
         assert prediction.collision_free and d < 0.5 + 0.5 + 1e-6
     elif name == "Reachability":
         assert prediction.X_WB is not None and d <= 1.0 + 1e-6
+    elif name == "N2M":
+        # An untrained head predicts near its initial mean: the base pose itself, in the
+        # base frame; the sampler then finds a collision-free pose close to it.
+        assert prediction.collision_free and prediction.X_WB is not None
+        assert np.linalg.norm(pose[:2] - np.asarray(scenario.robot.base.start_pose[:2])) < 1.5
+        assert set(prediction.diagnostics["timing_ms"]) >= {"filter", "forward", "footprint"}
     else:  # MobiPi searches the 2 x 2 m task area.
         assert prediction.X_WB is not None and d <= 2.5
