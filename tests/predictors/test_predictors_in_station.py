@@ -32,7 +32,9 @@ def _tiny_n2m_checkpoint(path):
     from n2m_drake.n2m.gmm import GMMHeadConfig
     from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
 
-    config = ModelConfig(PointNetConfig(num_points=256, dims=(32, 64)), GMMHeadConfig(hidden_dims=(64,)))
+    config = ModelConfig(
+        PointNetConfig(num_points=256, dims=(32, 64)), GMMHeadConfig(hidden_dims=(64,))
+    )
     save_checkpoint(path, build_model(config), config, {"task": "pick"})
     return path
 
