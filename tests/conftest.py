@@ -82,7 +82,11 @@ def write_rollouts(root, num: int, *, fail_every: int = 0) -> list[Rollout]:
             cloud=cloud,
             camera=camera,
             p_WTarget=target,
-            metadata={"task": "synthetic", "reason": None if success else "timeout"},
+            metadata={
+                "task": "synthetic",
+                "reason": None if success else "timeout",
+                "X_WB_reference": label.tolist(),
+            },
         )
         name = f"rollout_{i:05d}.npz"
         save_rollout(root / name, rollout)

@@ -26,7 +26,8 @@ import numpy as np
 import torch
 from pykdtree.kdtree import KDTree
 
-from n2m_drake.n2m.data.augment import se2_compose
+from n2m_drake.n2m.data.augment import se2_compose, se2_inverse
+from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.grouping import single_threaded_kdtree
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
@@ -75,6 +76,7 @@ class InferenceResult:
             base frame's axes (θ unchanged by the frame change).
         candidates_W: every candidate (K + num_samples, 3) in world, in the order tried.
         timing_ms: filter / forward / sampling / footprint / total wall times.
+        mixture: the network's GMMParams (batch of 1) in the observation's base frame.
     """
 
     X_WB: np.ndarray
@@ -85,6 +87,15 @@ class InferenceResult:
     covariances: np.ndarray
     candidates_W: np.ndarray
     timing_ms: dict[str, float] = field(default_factory=dict)
+    mixture: GMMParams | None = None
+
+    def nll_W(self, poses_W: np.ndarray, X_WB: np.ndarray) -> np.ndarray:
+        """−log p of world poses (n, 3) under the mixture, for the base pose X_WB the
+        prediction was made from (densities are in the base frame: the frame change is rigid,
+        so the value is the same)."""
+        poses_B = se2_compose(se2_inverse(np.asarray(X_WB, dtype=np.float64)), poses_W)
+        batch = torch.as_tensor(poses_B, dtype=torch.float32)[None]
+        return -self.mixture.log_prob(batch)[0].numpy().astype(np.float64)
 
 
 def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
@@ -211,4 +222,5 @@ class N2MInference:
                 "footprint": 1e3 * (t4 - t3),
                 "total": 1e3 * (t4 - t0),
             },
+            mixture=params.detach(),
         )

@@ -151,3 +151,28 @@ def test_pretraining_lowers_reconstruction_and_feeds_training(
     bad = small_config(tmp_path / "data", pretrained=str(run / "encoder.pt"))  # pointnet model
     with pytest.raises(ValueError, match="pretrained encoder config"):
         train_module.train(bad, out, progress=False)
+
+
+def test_copy_to_and_held_out_evaluation(tmp_path, rollout_factory):
+    from n2m_drake.n2m import evaluate as evaluate_module
+
+    rollout_factory(tmp_path / "data", 5)
+    ship = tmp_path / "ship" / "synthetic.pt"
+    train_module.main(
+        ["--task", "synthetic", "--data", str(tmp_path / "data"), "--num_components", "1",
+         "--output_dir", str(tmp_path / "runs"), "--debug", "--no_progress",
+         "--copy_to", str(ship)]
+    )  # fmt: skip
+    split = json.loads(ship.with_suffix(".metrics.json").read_text())
+    out = tmp_path / "eval.json"
+    evaluate_module.main(["--checkpoint", str(ship), "--data", str(tmp_path / "data"),
+                          "--views", "3", "--output", str(out)])  # fmt: skip
+    result = json.loads(out.read_text())
+    summary = result["summary"]
+    assert summary["held_out_rollouts"] == split["val_rollouts"]
+    assert {row["rollout"] for row in result["predictions"]} <= set(split["val_rollouts"])
+    assert math.isfinite(summary["nll_mean"])
+    # The synthetic labels are the reference pose jittered by <= 8 cm: the reference is near a
+    # success, every prediction's distance is finite and non-negative.
+    assert summary["reference_dist_nearest_success_m_median"] < 0.1
+    assert summary["n2m_dist_nearest_success_m_median"] >= 0.0

@@ -162,6 +162,12 @@ class N2MDataset(Dataset):
             "view": k,
         }
 
+    def view_cloud(self, r: int, k: int):
+        """The world-frame points of S that rollout `r`'s kept viewpoint `k` sees (un-augmented:
+        what the head camera would capture there)."""
+        rendered = self._renderer(r).render(self.views[r].poses_WB[k][None])
+        return self.rollouts[r].cloud.select(rendered.indices[0])
+
     def __getstate__(self) -> dict:
         # DataLoader workers get a copy without the renderers (rebuilt on demand, ~50 ms each).
         state = self.__dict__.copy()
