@@ -95,7 +95,12 @@ def evaluate(task: str, policy_spec: PolicySpec, trials: list[TrialSpec], worker
     bar = tqdm(total=len(trials), desc=f"eval {task} {policy_spec.label()}", unit="trial")
     for trial, outcome in run_trials(trials, policy_spec, workers=workers):
         results.append(
-            {"index": trial.index, "offset": list(trial.start.offset), **outcome.to_dict()}
+            {
+                "index": trial.index,
+                "offset": list(trial.start.offset),
+                "reference": trial.start.reference,
+                **outcome.to_dict(),
+            }
         )
         bar.update(1)
     bar.close()

@@ -26,11 +26,12 @@ from n2m_drake.tasks import make_task, task_names
 
 
 def cell_rates(metrics: dict) -> dict:
-    """{(reference, dx, dy): [successes, trials]} from grid evaluation metrics."""
+    """{(reference, dx, dy): [successes, trials]} from grid evaluation metrics (cells of
+    different reference poses — the modes of a task like close_drawer — are kept apart)."""
     cells: dict = {}
     for r in metrics["trials"]:
         dx, dy, _ = r["offset"]
-        key = (round(dx, 3), round(dy, 3))
+        key = (int(r.get("reference", 0)), round(dx, 3), round(dy, 3))
         s = cells.setdefault(key, [0, 0])
         s[0] += int(r["success"])
         s[1] += 1
@@ -45,8 +46,14 @@ def plot_maps(maps: dict, half_m: float, step_m: float, title: str, output: Path
 
     n = int(round(half_m / step_m))
     axis = np.arange(-n, n + 1) * step_m
-    fig, axes = plt.subplots(1, len(maps), figsize=(4.2 * len(maps), 4), squeeze=False)
-    for ax, (name, cells) in zip(axes[0], maps.items(), strict=True):
+    panels = []  # one per (policy, reference pose)
+    for name, cells in maps.items():
+        references = sorted({k[0] for k in cells})
+        for ref in references:
+            label = name if len(references) == 1 else f"{name}, reference {ref}"
+            panels.append((label, {k[1:]: v for k, v in cells.items() if k[0] == ref}))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4), squeeze=False)
+    for ax, (name, cells) in zip(axes[0], panels, strict=True):
         grid = np.full((len(axis), len(axis)), np.nan)
         for (dx, dy), (s, t) in cells.items():
             i = int(round(dx / step_m)) + n
@@ -64,7 +71,8 @@ def plot_maps(maps: dict, half_m: float, step_m: float, title: str, output: Path
         ax.plot(0, 0, "r+", ms=12, mew=2)
         ax.set_title(name)
         ax.set_xlabel("dy (m, lateral)")
-        ax.set_ylabel("dx (m, along reference heading)")
+        if ax is axes[0][0]:
+            ax.set_ylabel("dx (m, along reference heading)")
     fig.colorbar(im, ax=axes[0].tolist(), label="success rate")
     fig.suptitle(title)
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -98,7 +106,10 @@ def main(argv=None) -> int:
         if saved.get("key") == key:
             results = saved["results"]
             maps = {
-                n: {(c["dx"], c["dy"]): [c["successes"], c["trials"]] for c in r["cells"]}
+                n: {
+                    (c.get("reference", 0), c["dx"], c["dy"]): [c["successes"], c["trials"]]
+                    for c in r["cells"]
+                }
                 for n, r in results.items()
             }
     for name in args.policies:
@@ -115,8 +126,8 @@ def main(argv=None) -> int:
         results[name] = {
             "success_rate": metrics["success_rate"],
             "cells": [
-                {"dx": dx, "dy": dy, "successes": s, "trials": t}
-                for (dx, dy), (s, t) in sorted(cells.items())
+                {"reference": ref, "dx": dx, "dy": dy, "successes": s, "trials": t}
+                for (ref, dx, dy), (s, t) in sorted(cells.items())
             ],
             "failure_reasons": metrics["failure_reasons"],
             "wall_time_s": metrics["wall_time_s"],

@@ -35,3 +35,18 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
         resolve_policy("pick", str(tmp_path / "nope.pt"))
     with pytest.raises(ValueError, match="region"):
         make_trials("pick", "region:moon", 1, 0)
+
+
+def test_success_map_cells_keep_reference_modes_apart(tmp_path):
+    from n2m_drake.policies.success_map import cell_rates, plot_maps
+
+    trials = [
+        {"offset": [0.1, 0.0, 0.0], "reference": 0, "success": True},
+        {"offset": [0.1, 0.0, 0.0], "reference": 1, "success": False},
+        {"offset": [0.1, 0.0, 0.0], "reference": 1, "success": True},
+        {"offset": [0.0, -0.1, 0.0], "success": False},  # records without a reference: mode 0
+    ]
+    cells = cell_rates({"trials": trials})
+    assert cells == {(0, 0.1, 0.0): [1, 1], (1, 0.1, 0.0): [1, 2], (0, 0.0, -0.1): [0, 1]}
+    plot_maps({"cnn": cells}, 0.1, 0.1, "modes", tmp_path / "map")
+    assert (tmp_path / "map.png").stat().st_size > 0
