@@ -28,6 +28,12 @@ BENCH_ROWS = [
     ("n2m_model", "forward_ms_median", "N2M network forward, batch 1 (ms)", 1),
     ("predictors", "reachability_s_mean", "reachability prediction (s)", 3),
     ("predictors", "mobipi_s_mean", "Mobi-π-style prediction (s)", 1),
+    ("n2m", "inference_ms_median", "N2M inference, head-camera cloud in → free pose out (ms)", 1),
+    ("n2m", "filter_ms_median", "… of which voxel + outlier filter (ms)", 1),
+    ("n2m", "forward_ms_median", "… of which grouping + network (ms)", 1),
+    ("n2m", "sampling_ms_median", "… of which GMM candidates (ms)", 1),
+    ("n2m", "footprint_ms_median", "… of which footprint check (ms)", 1),
+    ("predictors", "n2m_s_mean", "N2M prediction through the predictor interface (s)", 3),
 ]
 
 
@@ -94,10 +100,49 @@ def success_map_lines(root: Path) -> list[str]:
     return lines or ["_No success maps yet._"]
 
 
+def n2m_table(root: Path) -> list[str]:
+    """Shipped N2M checkpoints: training (``<task>.metrics.json``) and held-out evaluation
+    (``<task>.eval.json``, `n2m.evaluate`)."""
+    rows, commands = [], []
+    for path in sorted((root / "artifacts" / "checkpoints").glob("*.pt")):
+        train, ev = _load(path.with_suffix(".metrics.json")), _load(path.with_suffix(".eval.json"))
+        if not train or not ev:
+            continue
+        e = ev["summary"]
+        rows.append(
+            f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
+            f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
+            f"{e['nll_mean']:.2f} | "
+            f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
+            f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+            f"{e['view_dist_nearest_success_m_median']:.3f} m, "
+            f"{e['view_yaw_to_nearest_success_deg_median']:.1f}° | "
+            f"{e['reference_dist_nearest_success_m_median']:.3f} m | "
+            f"{e['collision_free_fraction']:.2f} |"
+        )
+        commands += [f"- {e['task']}: `{train.get('command', '')}`; `{e.get('command', '')}`"]
+    if not rows:
+        return ["_No N2M checkpoints yet._"]
+    return [
+        "Held-out rollouts (validation split, never trained on), 10 augmentation viewpoints each,",
+        "through the full inference pipeline. Distances are to the nearest successful start pose",
+        "of the task's rollouts, in the task frame (median over predictions).",
+        "",
+        "| task | rollouts train / held out | epochs (time) | held-out NLL | N2M pose → "
+        "nearest success | no repositioning → nearest success | reference pose → nearest "
+        "success | collision-free |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        *commands,
+    ]
+
+
 def render(root: Path = ROOT) -> str:
     lines = ["### Benchmarks", "", *bench_table(_load(root / "artifacts" / "bench.json")), ""]
     lines += ["### Learned policies at their reference pose", "", *policy_table(root), ""]
     lines += ["### Pose sensitivity (success maps)", "", *success_map_lines(root)]
+    lines += ["", "### N2M: held-out evaluation of the shipped checkpoints", "", *n2m_table(root)]
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -471,7 +471,10 @@ def main(argv: list[str] | None = None) -> Path:
         tmp = args.copy_to.with_name(f".{args.copy_to.name}.tmp")
         shutil.copyfile(run_dir / CHECKPOINT_BEST, tmp)
         tmp.replace(args.copy_to)
-        write_json(args.copy_to.with_suffix(".metrics.json"), metrics)
+        command = "python -m n2m_drake.n2m.train " + " ".join(
+            sys.argv[1:] if argv is None else argv
+        )
+        write_json(args.copy_to.with_suffix(".metrics.json"), metrics | {"command": command})
         write_json(args.copy_to.with_suffix(".config.json"), config.to_dict())
     print(f"n2m.train: best val NLL {metrics['best_val_nll']} -> {run_dir}", flush=True)
     return run_dir
