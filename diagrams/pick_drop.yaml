@@ -30,3 +30,6 @@ randomization:
 - {model: table, x_m: [-0.5, 0.5], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
 - {model: chip_box, x_m: [-0.05, 0.25], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
 - {model: trash_bin, x_m: [-0.5, 0.5], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
+# The pick stage's base pose comes from N2M (the shipped checkpoint, trained on the pick CNN
+# policy's own rollouts); swap the tag for a baseline, e.g. `!Reachability {mode: best}`.
+predictor: !N2M {checkpoint: artifacts/checkpoints/pick.pt}

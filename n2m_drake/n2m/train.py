@@ -67,6 +67,11 @@ CHECKPOINT_BEST = "checkpoint_best.pt"
 # item end to end on 2 cores (render + augment + grouping in the worker, bf16 step in the main
 # process); the budget shortens the plan when the data set is larger or the machine is shared.
 DEFAULT_EPOCHS = 30
+ROTATION_NOTE = """The CLI's sample transform defaults to ±30° / 0.3 m instead of the paper's
+±180° / 1 m: inference always runs in the robot's own frame (the transform is the identity
+there), the viewpoint augmentation already varies the view by ±60° / ±2 m, and at our budget
+(~25k samples) the fully rotated problem was not learned: pick, 16 epochs at ±180° / 1 m, held
+out: yaw 33° from the nearest success (no better than not moving), position 0.20 m."""
 DEBUG = {
     "epochs": 2,
     "batch_size": 4,
@@ -410,9 +415,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--batch_size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=TrainConfig.lr)
     parser.add_argument("--num_viewpoints", type=int, default=AugmentConfig.num_viewpoints)
+    parser.add_argument(
+        "--rotation_deg", type=float, default=30.0,
+        help="random planar rotation of each sample, ± (the paper: 180; see ROTATION_NOTE)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--translation_m", type=float, default=0.3, help="random planar translation radius"
+    )
     parser.add_argument("--val_fraction", type=float, default=0.2)
     parser.add_argument("--max_rollouts", type=int, help="use the first N successful rollouts")
-    parser.add_argument("--num_workers", type=int, default=1)
+    parser.add_argument(
+        "--num_workers", type=int, default=2, help="DataLoader workers (loading is the bottleneck)"
+    )
     parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--copy_to", type=Path, help="also copy the best checkpoint here")
@@ -434,7 +448,10 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         model=ModelConfig(encoder=encoder_config(args.encoder), head=GMMHeadConfig(k)),
         optim=TrainConfig(lr=args.lr, warmup_steps=2 if args.debug else 50),
         augment=AugmentConfig(
-            num_viewpoints=debug.get("num_viewpoints", args.num_viewpoints), seed=args.seed
+            num_viewpoints=debug.get("num_viewpoints", args.num_viewpoints),
+            rotation_half_range_deg=args.rotation_deg,
+            translation_radius_m=args.translation_m,
+            seed=args.seed,
         ),
         epochs=debug.get("epochs", args.epochs),
         batch_size=debug.get("batch_size", args.batch_size),
