@@ -290,7 +290,11 @@ def train(
             model.head.initialize_from_poses(_sample_labels(train_ds, seed=config.seed))
     val_ds.set_epoch(0)
     val_loader = make_dataloader(
-        val_ds, batch_size=config.batch_size, shuffle=False, collate_fn=collate_fn
+        val_ds,
+        batch_size=config.batch_size,
+        shuffle=False,
+        num_workers=config.num_workers,
+        collate_fn=collate_fn,
     )
     budget_s = config.max_minutes * 60.0 if config.max_minutes else None
     print(
