@@ -70,8 +70,9 @@ DEFAULT_EPOCHS = 30
 ROTATION_NOTE = """The CLI's sample transform defaults to ±30° / 0.3 m instead of the paper's
 ±180° / 1 m: inference always runs in the robot's own frame (the transform is the identity
 there), the viewpoint augmentation already varies the view by ±60° / ±2 m, and at our budget
-(~25k samples) the fully rotated problem was not learned: pick, 16 epochs at ±180° / 1 m, held
-out: yaw 33° from the nearest success (no better than not moving), position 0.20 m."""
+(~25k samples) the fully rotated problem was not learned. Pick, 16 rollouts, 12-minute budget,
+held out (`n2m.evaluate`): at ±180° / 1 m the chosen pose was 0.20 m / 33° from the nearest
+success (the yaw no better than not moving); at ±30° / 0.3 m, 0.07 m / 9.5°."""
 DEBUG = {
     "epochs": 2,
     "batch_size": 4,
