@@ -8,8 +8,9 @@
    `num_points` points are drawn (seeded; with replacement when fewer remain) — the same
    voxel size and point count as the training samples (`AugmentConfig`).
 2. **forward** — FPS + kNN grouping and the network (bf16 autocast, one sample).
-3. **sampling** — candidate poses: the mode means by decreasing weight, then `num_samples`
-   draws from the mixture ordered by decreasing density; all mapped to world.
+3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
+   mean is free) `num_samples` draws from the mixture ordered by decreasing density; all
+   mapped to world.
 4. **footprint** — the first candidate whose base rectangle is free in the 2 cm occupancy
    grid of the filtered cloud (points 5 cm – 2 m above the floor) is returned. When none is
    free the result says so (`collision_free=False`, pose = the best mode mean).
@@ -53,7 +54,7 @@ class InferenceConfig:
     """
 
     voxel_m: float = 0.02
-    outlier_neighbors: int = 8
+    outlier_neighbors: int = 4
     outlier_std_ratio: float = 3.0
     num_points: int = 8192
     num_samples: int = 100
@@ -74,7 +75,8 @@ class InferenceResult:
         candidates_tried: candidates checked up to and including the chosen one (all when none).
         weights, means_W, covariances: the mixture (K,), (K, 3) in world, (K, 3, 3) in the
             base frame's axes (θ unchanged by the frame change).
-        candidates_W: every candidate (K + num_samples, 3) in world, in the order tried.
+        candidates_W: the candidates generated, in world, in the order tried: the K mode means,
+            followed by the num_samples draws when no mean was free.
         timing_ms: filter / forward / sampling / footprint / total wall times.
         mixture: the network's GMMParams (batch of 1) in the observation's base frame.
     """
@@ -148,8 +150,8 @@ class N2MInference:
         The outlier statistic is computed on the drawn points (the density the network sees):
         a point whose mean distance to its `outlier_neighbors` nearest drawn points exceeds
         the mean of that statistic by `outlier_std_ratio` standard deviations is replaced by
-        a redraw among the inliers. On 2 cores this costs ~2 ms instead of ~35 ms on the
-        ~40k voxels of a head-camera view (most of a 320 × 240 view is far, sparse surface).
+        a redraw among the inliers. That costs a few ms instead of ~35 ms for the ~40k voxels
+        of a head-camera view (most of a 320 × 240 view is far, sparse surface).
         """
         c = self.config
         if len(cloud_W) == 0:
@@ -170,6 +172,28 @@ class N2MInference:
         points[:, 3:] = filtered.rgb[pick].astype(np.float32) / 255.0
         return points, filtered
 
+    @staticmethod
+    def _to_world(X_WB: np.ndarray, poses_B: np.ndarray) -> np.ndarray:
+        poses_W = se2_compose(X_WB, poses_B)
+        poses_W[:, 2] = wrap_angle(poses_W[:, 2])
+        return poses_W
+
+    def _free(self, filtered: PointCloudXYZRGB, poses_W: np.ndarray) -> np.ndarray:
+        """Footprint-free flags of `poses_W` in the occupancy grid of `filtered`, built only
+        over the cells those footprints can touch (the checks are exact: cells outside it
+        cannot matter)."""
+        c = self.config
+        reach = self.footprint.max_radius_m(inflated=True) + 2 * c.occupancy_resolution_m
+        lo, hi = poses_W[:, :2].min(axis=0) - reach, poses_W[:, :2].max(axis=0) + reach
+        grid = OccupancyGrid.from_cloud(
+            filtered,
+            bounds=(lo, hi),
+            resolution_m=c.occupancy_resolution_m,
+            min_height_m=c.occupancy_min_height_m,
+            max_height_m=c.occupancy_max_height_m,
+        )
+        return FootprintChecker(grid, self.footprint).are_free(poses_W)
+
     def predict(self, cloud_W: PointCloudXYZRGB, X_WB) -> InferenceResult:
         """The pose for `cloud_W` observed from base pose `X_WB` = [x, y, θ] (world)."""
         c = self.config
@@ -181,29 +205,24 @@ class N2MInference:
         with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=c.bf16):
             params = self.model(torch.from_numpy(points)[None], groups)
         t2 = time.perf_counter()
-        generator = torch.Generator().manual_seed(c.seed)
-        modes_B = params.mode_means()[0].numpy().astype(np.float64)
-        if c.num_samples > 0:
+        modes_W = self._to_world(X_WB, params.mode_means()[0].numpy().astype(np.float64))
+        candidates_W = modes_W
+        t3 = time.perf_counter()
+        sampling_s = t3 - t2
+        free = self._free(filtered, modes_W)
+        footprint_s = time.perf_counter() - t3
+        if not free.any() and c.num_samples > 0:
+            # No mode mean is free: N samples, by decreasing density, after the means.
+            t4 = time.perf_counter()
+            generator = torch.Generator().manual_seed(c.seed)
             samples = params.sample(c.num_samples, generator)
             density = params.log_prob(samples)[0].numpy()
             samples_B = samples[0].numpy().astype(np.float64)[np.argsort(-density, kind="stable")]
-            candidates_B = np.concatenate([modes_B, samples_B])
-        else:
-            candidates_B = modes_B
-        candidates_W = se2_compose(X_WB, candidates_B)
-        candidates_W[:, 2] = wrap_angle(candidates_W[:, 2])
-        t3 = time.perf_counter()
-        reach = self.footprint.max_radius_m(inflated=True) + 2 * c.occupancy_resolution_m
-        lo, hi = candidates_W[:, :2].min(axis=0) - reach, candidates_W[:, :2].max(axis=0) + reach
-        grid = OccupancyGrid.from_cloud(  # only the cells the candidates' footprints can touch
-            filtered,
-            bounds=(lo, hi),
-            resolution_m=c.occupancy_resolution_m,
-            min_height_m=c.occupancy_min_height_m,
-            max_height_m=c.occupancy_max_height_m,
-        )
-        free = FootprintChecker(grid, self.footprint).are_free(candidates_W)
-        t4 = time.perf_counter()
+            candidates_W = np.concatenate([modes_W, self._to_world(X_WB, samples_B)])
+            t5 = time.perf_counter()
+            free = self._free(filtered, candidates_W)
+            sampling_s += t5 - t4
+            footprint_s += time.perf_counter() - t5
         index = int(np.argmax(free)) if free.any() else None
         order = params.mode_order()[0].numpy()
         means_W = se2_compose(X_WB, params.means[0].numpy().astype(np.float64))
@@ -218,9 +237,9 @@ class N2MInference:
             timing_ms={
                 "filter": 1e3 * (t1 - t0),
                 "forward": 1e3 * (t2 - t1),
-                "sampling": 1e3 * (t3 - t2),
-                "footprint": 1e3 * (t4 - t3),
-                "total": 1e3 * (t4 - t0),
+                "sampling": 1e3 * sampling_s,
+                "footprint": 1e3 * footprint_s,
+                "total": 1e3 * (time.perf_counter() - t0),
             },
             mixture=params.detach(),
         )

@@ -40,17 +40,20 @@ def voxel_downsample(cloud: PointCloudXYZRGB, voxel_size_m: float) -> PointCloud
     if len(cloud) == 0:
         return PointCloudXYZRGB.empty()
     keys = voxel_keys(cloud.xyz, voxel_size_m)
-    # Unstable sort: ~7× faster than "stable" here; it only permutes points within a voxel,
-    # which changes the means by float rounding at most (colour sums are exact).
-    order = np.argsort(keys)
-    sorted_keys = keys[order]
-    starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
-    counts = np.diff(np.r_[starts, len(sorted_keys)])[:, None]
-    xyz_sum = np.add.reduceat(cloud.xyz[order].astype(np.float64), starts, axis=0)
-    rgb_sum = np.add.reduceat(cloud.rgb[order].astype(np.float64), starts, axis=0)
+    # Sums per voxel by bincount over the voxel number of each point (~1.5x faster than a
+    # sort + reduceat over gathered float64 copies: the head-camera view is ~50k points and
+    # N2M inference has a 15 ms budget).
+    _, voxel, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    n = len(counts)
+    xyz = np.empty((n, 3))
+    rgb = np.empty((n, 3))
+    for j in range(3):
+        xyz[:, j] = np.bincount(voxel, weights=cloud.xyz[:, j], minlength=n)
+        rgb[:, j] = np.bincount(voxel, weights=cloud.rgb[:, j], minlength=n)
+    counts = counts[:, None]
     return PointCloudXYZRGB(
-        (xyz_sum / counts).astype(np.float32),
-        np.clip(np.rint(rgb_sum / counts), 0, 255).astype(np.uint8),
+        (xyz / counts).astype(np.float32),
+        np.clip(np.rint(rgb / counts), 0, 255).astype(np.uint8),
     )
 
 
