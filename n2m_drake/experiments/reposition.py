@@ -52,7 +52,7 @@ def run(task_name: str, predictors: list[str], trials: int, seed: int, policy: s
     from n2m_drake.tasks import make_task
 
     task = make_task(task_name)
-    spec = PolicySpec("learned", str(ROOT / policy))
+    spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(ROOT / policy))
     manipulation = make_policy(spec, task)
     chosen = make_predictors(predictors, task_name)
     rows = []
@@ -108,7 +108,9 @@ def main(argv=None) -> int:
     parser.add_argument("--predictors", nargs="+", default=["n2m", "stay", "oracle"])
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--policy", help="checkpoint (default artifacts/policies/<task>/cnn.pt)")
+    parser.add_argument(
+        "--policy", help="expert or a checkpoint (default artifacts/policies/<task>/cnn.pt)"
+    )
     parser.add_argument("--output", type=Path, required=True)
     args = parser.parse_args(argv)
     policy = args.policy or f"artifacts/policies/{args.task}/cnn.pt"
