@@ -18,7 +18,8 @@ what the station's predictor does with a head-camera view. Reported per task:
 - ``dist_label_m``: to the rollout's own successful pose;
 - the same distances for two references: the viewpoint itself (no repositioning) and the task's
   reference pose (the demonstrations' pose);
-- ``collision_free_fraction`` and the inference time.
+- ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight)
+  and, for K ≥ 2, the distance between the two heaviest modes.
 """
 
 from __future__ import annotations
@@ -106,6 +107,11 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
                 row[f"{name}_dist_nearest_success_m"] = float(d[0])
                 row[f"{name}_yaw_to_nearest_success_deg"] = float(yaw[0])
                 row[f"{name}_dist_label_m"] = float(np.linalg.norm(pose_T[0, :2] - label_T[0, :2]))
+            row["weights"] = [float(w) for w in result.weights]
+            if len(result.means_W) > 1:  # how far apart the two best modes are (m)
+                row["mode_separation_m"] = float(
+                    np.linalg.norm(result.means_W[0, :2] - result.means_W[1, :2])
+                )
             row["collision_free"] = bool(result.collision_free)
             row["inference_ms"] = result.timing_ms["total"]
             rows.append(row)
@@ -126,7 +132,10 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
         "collision_free_fraction": float(np.mean([row["collision_free"] for row in rows])),
         "inference_ms_median": med("inference_ms"),
         "num_successful_rollouts": len(successes),
+        "mode_weights_median": np.median([row["weights"] for row in rows], axis=0).tolist(),
     }
+    if "mode_separation_m" in rows[0]:
+        summary["mode_separation_m_median"] = med("mode_separation_m")
     for name in ("n2m", "view", "reference"):
         for key in ("dist_nearest_success_m", "yaw_to_nearest_success_deg", "dist_label_m"):
             summary[f"{name}_{key}_median"] = med(f"{name}_{key}")
