@@ -99,3 +99,11 @@ def test_real_pick_trial_records_scene_and_camera(tmp_path):
     assert 0.0 < cam.robot_mask.mean() < 0.5
     assert (cam.z_near_m, cam.z_far_m) == (0.1, 6.0)
     assert 0.6 < rollout.p_WTarget[2] < 1.0 and set(meta["scene_offsets"]) == {"chip_box"}
+
+
+def test_trials_cycle_through_the_reference_poses():
+    from n2m_drake.n2m.data.collect import collect_start
+
+    assert [collect_start(i, "collection", 2).reference for i in range(4)] == [0, 1, 0, 1]
+    assert {collect_start(i, "collection", 1).reference for i in range(3)} == {0}
+    assert collect_start(3, "task_area", 2).region == "task_area"

@@ -6,7 +6,8 @@ Example::
         --output_dir artifacts/n2m_rollouts/pick --workers 2
 
 Trial i uses seed ``base_seed * 1_000_000 + i``: it fixes the scene randomization, the task
-reset, the start pose (uniform in the task's ``--region`` around the reference pose, design §3:
+reset, the start pose (uniform in the task's ``--region`` around reference pose i mod K,
+design §3:
 collection = 0.4 × 0.4 m, ±15°) and the execution noise. At the start pose, before the first
 step, the robot captures the stitched scene cloud S (``Station.capture_stitched_cloud``: it
 turns in place and takes 4 captures, its own pixels masked), the head camera's pose in the base
@@ -89,6 +90,12 @@ class CollectTrial:
     policy: PolicySpec
 
 
+def collect_start(index: int, region: str, num_modes: int) -> StartPose:
+    """Trial `index` starts in `region` around reference pose ``index mod num_modes``: a task
+    with several reference poses (close_drawer's left and right) gets rollouts around each."""
+    return StartPose(region=region, reference=index % num_modes)
+
+
 def run_collect_trial(trial: CollectTrial) -> dict:
     """One trial in this process: rollout with the scene captured at its start; writes the
     rollout file and returns its manifest entry."""
@@ -97,7 +104,7 @@ def run_collect_trial(trial: CollectTrial) -> dict:
     outcome = rollout(
         task,
         policy,
-        StartPose(region=trial.region),
+        collect_start(trial.index, trial.region, task.num_modes),
         trial.seed,
         start_hook=lambda station, context: capture_scene(station, context, task),
     )
