@@ -7,11 +7,11 @@ Example::
 
 Trial i uses seed ``base_seed * 1_000_000 + i``: it fixes the scene randomization, the task
 reset, the start pose (uniform in the task's ``--region`` around reference pose i mod K,
-design §3:
-collection = 0.4 × 0.4 m, ±15°) and the execution noise. At the start pose, before the first
-step, the robot captures the stitched scene cloud S (``Station.capture_stitched_cloud``: it
-turns in place and takes 4 captures, its own pixels masked), the head camera's pose in the base
-frame, the robot's pixel mask and the target position; then the policy runs. Every finished
+design §3: collection = 0.4 × 0.4 m, ±15°) and the execution noise. At the start pose,
+before the first step, the robot captures the stitched scene cloud S
+(``Station.capture_stitched_cloud``: it turns in place and takes 4 captures, its own pixels
+masked), the head camera's pose in the base frame, the robot's pixel mask and the target
+position; then the policy runs. Every finished
 trial, success or not, is written atomically with its manifest entry (format:
 ``n2m_drake/n2m/data/rollouts.py``). Collection stops once ``--successes`` trials succeeded (with
 W workers up to W − 1 trials that were already running finish and are kept as well); a killed
