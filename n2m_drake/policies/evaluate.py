@@ -61,7 +61,11 @@ def grid_offsets(half_m: float, step_m: float, yaw_offsets_deg=(0.0,)) -> list[t
     ]
 
 
-def make_trials(task_name: str, poses: str, trials: int, seed: int, **grid) -> list[TrialSpec]:
+def make_trials(
+    task_name: str, poses: str, trials: int, seed: int, face_target: bool = True, **grid
+) -> list[TrialSpec]:
+    """Trial specs; grid cells face the target (``face_target``) or keep the reference
+    pose's heading (tasks whose reference does not look straight at the target)."""
     task = make_task(task_name)
     specs = []
 
@@ -76,7 +80,7 @@ def make_trials(task_name: str, poses: str, trials: int, seed: int, **grid) -> l
         for k in range(task.num_modes):
             for offset in grid_offsets(**grid):
                 for _ in range(trials):
-                    add(StartPose(offset=offset, reference=k, face_target=True))
+                    add(StartPose(offset=offset, reference=k, face_target=face_target))
     elif poses.startswith("region:"):
         region = poses.split(":", 1)[1]
         if region not in REGIONS:

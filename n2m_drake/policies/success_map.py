@@ -6,9 +6,11 @@ Example::
         --trials 3 --half_m 0.3 --step_m 0.1 --output artifacts/success_maps/pick
 
 For each policy, every grid cell (dx, dy in the reference frame; the base faces
-the target) is tried ``--trials`` times with distinct seeds; the scripted
-expert's map stands in for pure reachability. Writes ``<output>.json`` (all
-numbers) and ``<output>.png`` / ``.svg`` (one heat map per policy).
+the target, or with ``--heading reference`` keeps the reference pose's heading — for tasks
+like close_drawer whose reference poses look at the drawer from the side) is tried
+``--trials`` times with distinct seeds, around each of the task's reference poses; the
+scripted expert's map stands in for pure reachability. Writes ``<output>.json`` (all
+numbers) and ``<output>.png`` / ``.svg`` (one heat map per policy and reference pose).
 """
 
 from __future__ import annotations
@@ -94,6 +96,10 @@ def main(argv=None) -> int:
     parser.add_argument("--step_m", type=float, default=0.1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--heading", choices=("face_target", "reference"), default="face_target",
+        help="cell yaw: facing the target, or the reference pose's own heading",
+    )  # fmt: skip
     parser.add_argument("--output", type=Path, required=True, help="path stem for .json/.png")
     args = parser.parse_args(argv)
     make_task(args.task)
@@ -118,7 +124,13 @@ def main(argv=None) -> int:
             continue
         spec = resolve_policy(args.task, name)
         trials = make_trials(
-            args.task, "grid", args.trials, args.seed, half_m=args.half_m, step_m=args.step_m
+            args.task,
+            "grid",
+            args.trials,
+            args.seed,
+            face_target=args.heading == "face_target",
+            half_m=args.half_m,
+            step_m=args.step_m,
         )
         metrics = evaluate(args.task, spec, trials, args.workers)
         cells = cell_rates(metrics)
