@@ -138,11 +138,26 @@ def n2m_table(root: Path) -> list[str]:
     ]
 
 
+def reposition_table(root: Path) -> list[str]:
+    """Closed-loop trials (`experiments.reposition`): the policy from each predictor's pose."""
+    lines = []
+    for path in sorted((root / "artifacts" / "reposition").glob("*.json")):
+        m = _load(path)
+        lines += [f"**{m['task']}** ({m['policy']}) — `{m.get('command', '')}`", ""]
+        lines += ["| predictor | successes | 95% CI |", "|---|---|---|"]
+        for name, r in m["summary"].items():
+            lo, hi = r["ci95"]
+            lines.append(f"| {name} | {r['successes']}/{r['trials']} | {lo:.2f}–{hi:.2f} |")
+        lines.append("")
+    return lines or ["_No reposition trials yet._"]
+
+
 def render(root: Path = ROOT) -> str:
     lines = ["### Benchmarks", "", *bench_table(_load(root / "artifacts" / "bench.json")), ""]
     lines += ["### Learned policies at their reference pose", "", *policy_table(root), ""]
     lines += ["### Pose sensitivity (success maps)", "", *success_map_lines(root)]
     lines += ["", "### N2M: held-out evaluation of the shipped checkpoints", "", *n2m_table(root)]
+    lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
     return "\n".join(lines).rstrip() + "\n"
 
 
