@@ -49,9 +49,7 @@ def task_frame(rollout) -> np.ndarray:
 
 
 def in_task_frame(rollout, poses_W: np.ndarray) -> np.ndarray:
-    out = se2_compose(se2_inverse(task_frame(rollout)), np.asarray(poses_W, dtype=np.float64))
-    out[..., 2] = wrap_angle(out[..., 2])
-    return out
+    return se2_compose(se2_inverse(task_frame(rollout)), np.asarray(poses_W, dtype=np.float64))
 
 
 def nearest(poses_T: np.ndarray, successes_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

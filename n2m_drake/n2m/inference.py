@@ -27,14 +27,13 @@ import numpy as np
 import torch
 from pykdtree.kdtree import KDTree
 
-from n2m_drake.n2m.data.augment import se2_compose, se2_inverse
+from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.grouping import single_threaded_kdtree
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import voxel_downsample
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
-from n2m_drake.perception.stitch import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -115,16 +114,6 @@ def _inlier_mask(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
     return mean <= mean.mean() + std_ratio * mean.std()
 
 
-def _to_base_frame(xyz_W: np.ndarray, X_WB: np.ndarray) -> np.ndarray:
-    c, s = np.cos(X_WB[2]), np.sin(X_WB[2])
-    d = xyz_W[:, :2] - np.asarray(X_WB[:2], dtype=np.float32)
-    out = np.empty_like(xyz_W, dtype=np.float32)
-    out[:, 0] = c * d[:, 0] + s * d[:, 1]
-    out[:, 1] = -s * d[:, 0] + c * d[:, 1]
-    out[:, 2] = xyz_W[:, 2]
-    return out
-
-
 class N2MInference:
     """Runs a trained N2MNet on clouds (see the module docstring)."""
 
@@ -168,15 +157,9 @@ class N2MInference:
                 pick = np.concatenate([kept, refill])
                 xyz = filtered.xyz[pick]
         points = np.empty((c.num_points, 6), dtype=np.float32)
-        points[:, :3] = _to_base_frame(xyz, X_WB)
+        points[:, :3] = se2_apply(se2_inverse(X_WB), xyz)
         points[:, 3:] = filtered.rgb[pick].astype(np.float32) / 255.0
         return points, filtered
-
-    @staticmethod
-    def _to_world(X_WB: np.ndarray, poses_B: np.ndarray) -> np.ndarray:
-        poses_W = se2_compose(X_WB, poses_B)
-        poses_W[:, 2] = wrap_angle(poses_W[:, 2])
-        return poses_W
 
     def _free(self, filtered: PointCloudXYZRGB, poses_W: np.ndarray) -> np.ndarray:
         """Footprint-free flags of `poses_W` in the occupancy grid of `filtered`, built only
@@ -205,7 +188,7 @@ class N2MInference:
         with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=c.bf16):
             params = self.model(torch.from_numpy(points)[None], groups)
         t2 = time.perf_counter()
-        modes_W = self._to_world(X_WB, params.mode_means()[0].numpy().astype(np.float64))
+        modes_W = se2_compose(X_WB, params.mode_means()[0].numpy().astype(np.float64))
         candidates_W = modes_W
         t3 = time.perf_counter()
         sampling_s = t3 - t2
@@ -218,7 +201,7 @@ class N2MInference:
             samples = params.sample(c.num_samples, generator)
             density = params.log_prob(samples)[0].numpy()
             samples_B = samples[0].numpy().astype(np.float64)[np.argsort(-density, kind="stable")]
-            candidates_W = np.concatenate([modes_W, self._to_world(X_WB, samples_B)])
+            candidates_W = np.concatenate([modes_W, se2_compose(X_WB, samples_B)])
             t5 = time.perf_counter()
             free = self._free(filtered, candidates_W)
             sampling_s += t5 - t4

@@ -44,7 +44,7 @@ from n2m_drake.n2m.encoders import (
     gather_points,
 )
 from n2m_drake.n2m.fitting import TrainConfig as OptimConfig
-from n2m_drake.n2m.fitting import lr_factor
+from n2m_drake.n2m.fitting import lr_factor, make_optimizer
 from n2m_drake.n2m.grouping import CloudGroups
 from n2m_drake.runs import make_run_dir, write_atomic, write_json
 
@@ -197,13 +197,7 @@ def pretrain(
         raise ValueError(f"no items in {data}")
     model = PointMAE(encoder_cfg, mae)
     model.train()
-    decay = [p for p in model.parameters() if p.ndim >= 2]
-    no_decay = [p for p in model.parameters() if p.ndim < 2]
-    optimizer = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": optim.weight_decay}, {"params": no_decay}],
-        lr=optim.lr,
-        weight_decay=0.0,
-    )
+    optimizer = make_optimizer(model, optim)
     items = len(dataset) if max_items_per_epoch is None else min(len(dataset), max_items_per_epoch)
     steps_per_epoch = max(1, items // batch_size)
     levels = model.encoder.grouping_levels()

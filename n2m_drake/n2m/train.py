@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import shutil
@@ -161,13 +162,6 @@ def to_batch(collated: dict[str, Any]) -> Batch:
         groups=collated["groups"].to_torch(),
         poses=collated["poses"],
     )
-
-
-def _limited(iterable, limit: int | None):
-    for i, item in enumerate(iterable):
-        if limit is not None and i >= limit:
-            return
-        yield item
 
 
 def mode_errors(params: GMMParams, poses: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -317,7 +311,7 @@ def train(
             drop_last=len(train_ds) >= config.batch_size,
             collate_fn=collate_fn,
         )
-        batches = (to_batch(c) for c in _limited(loader, steps_per_epoch))
+        batches = (to_batch(c) for c in itertools.islice(loader, steps_per_epoch))
         if progress:
             batches = tqdm(batches, total=steps_per_epoch, desc=f"epoch {epoch}", leave=False)
         optim = dataclasses.replace(config.optim, max_steps=planned_epochs * steps_per_epoch)
