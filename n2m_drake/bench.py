@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.runs import write_json
-
-DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
 
 
 def bench_sim(duration_s: float = 3.0) -> dict:

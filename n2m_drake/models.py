@@ -6,8 +6,10 @@ from pathlib import Path
 
 from pydrake.multibody.parsing import PackageMap, Parser
 
+from n2m_drake.paths import MODELS_DIR
+
 PACKAGE_NAME = "n2m_models"
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+__all__ = ["MODELS_DIR", "PACKAGE_NAME", "add_package_paths", "package_xml"]
 
 
 def package_xml() -> Path:

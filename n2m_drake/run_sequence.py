@@ -30,12 +30,12 @@ from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 from n2m_drake.runs import make_run_dir, write_atomic, write_json
 from n2m_drake.scenario import TASKS, load_scenario, scenario_to_yaml
 from n2m_drake.station import build_station
 
-DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
 FIRST_STAGE = {"pick_drop": "pick"}
 
 

@@ -26,6 +26,7 @@ from pydrake.multibody.parsing import ModelDirective
 from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.sensors import CameraConfig
 
+from n2m_drake.paths import repo_path
 from n2m_drake.predictors.config import N2M, PredictorConfig, Stay
 
 TASKS = ("pick", "drop", "close_drawer", "close_door", "pick_drop")
@@ -122,27 +123,20 @@ class PoseRandomization:
 
 @dataclass
 class PerceptionConfig:
-    """Point-cloud processing shared by collection, augmentation and inference.
+    """How the station builds the scene cloud S (`Station.capture_stitched_cloud`).
+
+    The filters before the network (voxel, outliers, occupancy grid) are not set here: they
+    must match what the checkpoint was trained with, so N2M inference takes them from the
+    checkpoint (`n2m.inference.InferenceConfig`, `n2m.data.augment.AugmentConfig`).
 
     Attributes:
         num_captures: captures stitched at the navigation pose; the robot turns
             in place by 360/num_captures degrees between them.
         stitch_voxel_m: voxel size of the stitched scene cloud S.
-        filter_voxel_m: voxel size applied before the network (design §5: 2 cm).
-        outlier_neighbors, outlier_std_ratio: statistical outlier filter.
-        occupancy_resolution_m: occupancy grid cell size (design §5: 2 cm).
-        occupancy_min_height_m, occupancy_max_height_m: points in this height
-            band become obstacles.
     """
 
     num_captures: int = 4
     stitch_voxel_m: float = 0.01
-    filter_voxel_m: float = 0.02
-    outlier_neighbors: int = 16
-    outlier_std_ratio: float = 2.5
-    occupancy_resolution_m: float = 0.02
-    occupancy_min_height_m: float = 0.05
-    occupancy_max_height_m: float = 2.0
 
 
 @dataclass
@@ -416,8 +410,6 @@ def validate_scenario(scenario: Scenario) -> None:
         ("robot.base.control_period_s", base.control_period_s),
         ("plant_config.time_step", scenario.plant_config.time_step),
         ("perception.stitch_voxel_m", scenario.perception.stitch_voxel_m),
-        ("perception.filter_voxel_m", scenario.perception.filter_voxel_m),
-        ("perception.occupancy_resolution_m", scenario.perception.occupancy_resolution_m),
     ):
         if not (value > 0 and math.isfinite(value)):
             fail(name, f"must be positive, got {value}")
@@ -454,9 +446,7 @@ def validate_scenario(scenario: Scenario) -> None:
     if isinstance(scenario.predictor, N2M):
         if not scenario.predictor.checkpoint:
             fail("predictor.checkpoint", "!N2M needs a checkpoint path")
-        path = Path(scenario.predictor.checkpoint)
-        if not path.is_absolute():
-            path = Path(__file__).resolve().parent.parent / path
+        path = repo_path(scenario.predictor.checkpoint)
         if not path.is_file():
             fail("predictor.checkpoint", f"checkpoint not found at {path}")
 

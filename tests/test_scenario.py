@@ -44,7 +44,7 @@ def test_round_trip_through_yaml():
         ("{robot: {base: {start_pose: [0, zero, 0]}}}", "robot.base.start_pose[1]"),
         ("{robot: {base: {start_pose: [0, 0]}}}", "robot.base.start_pose"),
         ("{task: fly}", "task"),
-        ("{perception: {filter_voxel_m: -1}}", "perception.filter_voxel_m"),
+        ("{perception: {stitch_voxel_m: -1}}", "perception.stitch_voxel_m"),
         ("{robot: {arm: {home_q: [0, 0, 0]}}}", "robot.arm.home_q"),
         ("{randomization: [{model: nothing}]}", "randomization[0].model"),
         ("{robot: {base_model: package://n2m_models/robot/missing.sdf}}", "robot.base_model"),

@@ -16,7 +16,9 @@ import argparse
 import json
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent.parent
+from n2m_drake.paths import REPO_ROOT
+
+ROOT = REPO_ROOT
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
 BENCH_ROWS = [

@@ -22,9 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from n2m_drake.paths import repo_path
 from n2m_drake.runs import write_json
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def make_predictors(names: list[str], task_name: str) -> dict:
@@ -52,7 +51,7 @@ def run(task_name: str, predictors: list[str], trials: int, seed: int, policy: s
     from n2m_drake.tasks import make_task
 
     task = make_task(task_name)
-    spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(ROOT / policy))
+    spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(repo_path(policy)))
     manipulation = make_policy(spec, task)
     chosen = make_predictors(predictors, task_name)
     rows = []

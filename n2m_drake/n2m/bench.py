@@ -20,6 +20,7 @@ from n2m_drake.n2m.fitting import Batch, TrainConfig, fit
 from n2m_drake.n2m.grouping import group_batch
 from n2m_drake.n2m.losses import LossConfig
 from n2m_drake.n2m.model import ModelConfig, build_model
+from n2m_drake.paths import repo_path
 
 
 def _times_ms(
@@ -137,13 +138,11 @@ def bench_n2m_inference(
     filter, forward (grouping + network), sampling, footprint; `checkpoint` (None: an untrained
     default model, same cost), `collision_free_fraction`, `num_points_in_median`.
     """
-    from pathlib import Path
 
     from n2m_drake.n2m.inference import N2MInference
     from n2m_drake.predictors.bench import pick_scene, task_area_poses
 
-    repo = Path(__file__).resolve().parents[2]
-    path = repo / checkpoint if checkpoint else None
+    path = repo_path(checkpoint) if checkpoint else None
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(num_threads)
     try:

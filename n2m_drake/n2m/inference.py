@@ -4,9 +4,10 @@
 
 1. **filter** — the cloud (world frame, robot pixels already removed) is expressed in the
    current base frame B (the frame the network was trained in: a sample's frame is a robot
-   frame), reduced to one point per 2 cm voxel, cleaned of statistical outliers, and
-   `num_points` points are drawn (seeded; with replacement when fewer remain) — the same
-   voxel size and point count as the training samples (`AugmentConfig`).
+   frame), reduced to one point per 2 cm voxel, and `num_points` points are drawn (seeded;
+   with replacement when fewer remain) — the same voxel size and point count as the training
+   samples (`AugmentConfig`); drawn points that are isolated (fewer than 2 others within
+   8 cm, `perception.filters.grid_inlier_mask`) are replaced by redraws among the rest.
 2. **forward** — FPS + kNN grouping and the network (bf16 autocast, one sample).
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density; all
@@ -25,14 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from pykdtree.kdtree import KDTree
 
 from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
-from n2m_drake.n2m.grouping import single_threaded_kdtree
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
-from n2m_drake.perception.filters import voxel_downsample
+from n2m_drake.perception.filters import grid_inlier_mask, voxel_downsample
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 
 
@@ -42,8 +41,12 @@ class InferenceConfig:
 
     Attributes:
         voxel_m: voxel filter size (training samples use the same, `AugmentConfig.voxel_m`).
-        outlier_neighbors, outlier_std_ratio: statistical outlier removal on the drawn points
-            (0 neighbours: off; 3σ: only isolated points, which training samples lack).
+        outlier_cell_m, outlier_min_neighbors: outlier rule on the drawn points: a point with
+            fewer than `outlier_min_neighbors` other drawn points in the 3×3×3 block of cells
+            of this side around it is replaced (`grid_inlier_mask`; 0 neighbours: off). At
+            8 cm / 2 it removes ~1.5 % of a head-camera view's points (isolated far-range
+            points), about as many as Open3D's 4-neighbour 3σ statistical rule, at a fifth of
+            the cost.
         num_points: points fed to the network (`AugmentConfig.num_points`).
         num_samples: mixture draws after the mode means.
         occupancy_resolution_m, occupancy_min_height_m, occupancy_max_height_m: the grid the
@@ -53,8 +56,8 @@ class InferenceConfig:
     """
 
     voxel_m: float = 0.02
-    outlier_neighbors: int = 4
-    outlier_std_ratio: float = 3.0
+    outlier_cell_m: float = 0.08
+    outlier_min_neighbors: int = 2
     num_points: int = 8192
     num_samples: int = 100
     occupancy_resolution_m: float = 0.02
@@ -106,14 +109,6 @@ def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
     return np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
 
 
-def _inlier_mask(xyz: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
-    """Open3D's statistical outlier rule on `xyz` (mean distance to the k nearest others)."""
-    with single_threaded_kdtree():
-        dist, _ = KDTree(np.ascontiguousarray(xyz, dtype=np.float32)).query(xyz, k=k + 1)
-    mean = dist[:, 1:].mean(axis=1)
-    return mean <= mean.mean() + std_ratio * mean.std()
-
-
 class N2MInference:
     """Runs a trained N2MNet on clouds (see the module docstring)."""
 
@@ -136,11 +131,9 @@ class N2MInference:
     def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray):
         """(points (num_points, 6) float32 in B, the voxel-filtered cloud in world).
 
-        The outlier statistic is computed on the drawn points (the density the network sees):
-        a point whose mean distance to its `outlier_neighbors` nearest drawn points exceeds
-        the mean of that statistic by `outlier_std_ratio` standard deviations is replaced by
-        a redraw among the inliers. That costs a few ms instead of ~35 ms for the ~40k voxels
-        of a head-camera view (most of a 320 × 240 view is far, sparse surface).
+        The outlier rule runs on the drawn points (the density the network sees), ~1 ms,
+        instead of on the ~40k voxels of a head-camera view (most of a 320 × 240 view is far,
+        sparse surface): an outlier is replaced by a redraw among the inliers.
         """
         c = self.config
         if len(cloud_W) == 0:
@@ -149,8 +142,8 @@ class N2MInference:
         rng = np.random.default_rng(c.seed)
         pick = _draw(rng, len(filtered), c.num_points)
         xyz = filtered.xyz[pick]
-        if c.outlier_neighbors > 0 and len(xyz) > c.outlier_neighbors + 1:
-            inlier = _inlier_mask(xyz, c.outlier_neighbors, c.outlier_std_ratio)
+        if c.outlier_min_neighbors > 0:
+            inlier = grid_inlier_mask(xyz, c.outlier_cell_m, c.outlier_min_neighbors)
             if inlier.any() and not inlier.all():
                 kept = pick[inlier]
                 refill = kept[_draw(rng, len(kept), len(pick) - len(kept))]
@@ -164,12 +157,19 @@ class N2MInference:
     def _free(self, filtered: PointCloudXYZRGB, poses_W: np.ndarray) -> np.ndarray:
         """Footprint-free flags of `poses_W` in the occupancy grid of `filtered`, built only
         over the cells those footprints can touch (the checks are exact: cells outside it
-        cannot matter)."""
+        cannot matter) from the points in that area and height band."""
         c = self.config
         reach = self.footprint.max_radius_m(inflated=True) + 2 * c.occupancy_resolution_m
         lo, hi = poses_W[:, :2].min(axis=0) - reach, poses_W[:, :2].max(axis=0) + reach
+        # A superset of the grid's points (one cell of margin; `from_cloud` keeps exactly the
+        # ones in its cells), selected in float32 before the float64 copy it makes.
+        x0, y0 = lo - c.occupancy_resolution_m
+        x1, y1 = hi + c.occupancy_resolution_m
+        x, y, z = filtered.xyz.T
+        near = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+        near &= (z >= c.occupancy_min_height_m) & (z <= c.occupancy_max_height_m)
         grid = OccupancyGrid.from_cloud(
-            filtered,
+            filtered.xyz[near],
             bounds=(lo, hi),
             resolution_m=c.occupancy_resolution_m,
             min_height_m=c.occupancy_min_height_m,

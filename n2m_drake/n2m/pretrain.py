@@ -34,7 +34,7 @@ from torch import Tensor, nn
 from torch.utils.data import ConcatDataset
 
 from n2m_drake.n2m.data.augment import AugmentConfig
-from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader
+from n2m_drake.n2m.data.dataset import OUTCOMES, N2MDataset, make_dataloader
 from n2m_drake.n2m.encoders import (
     PointBertConfig,
     PointBertEncoder,
@@ -179,8 +179,11 @@ def pretrain(
     num_workers: int = 1,
     seed: int = 0,
     progress: bool = True,
+    outcome: str = "any",
 ) -> dict[str, Any]:
-    """Pretrain on every successful rollout of the `data` directories; writes
+    """Pretrain on the rollouts of the `data` directories whose outcome is `outcome`
+    (`N2MDataset`: "success", "failure" or "any"); an epoch is `max_items_per_epoch` random
+    items (None: all of them); writes
     ``run_dir/encoder.pt`` (after every epoch) and ``metrics.json``; returns the metrics."""
     from tqdm import tqdm
 
@@ -191,7 +194,9 @@ def pretrain(
     optim = optim or OptimConfig(lr=1e-3, warmup_steps=20)
     augment = augment or AugmentConfig()
     torch.manual_seed(seed)
-    datasets = [N2MDataset(d, split="all", config=augment, lenient=True) for d in data]
+    datasets = [
+        N2MDataset(d, split="all", config=augment, lenient=True, outcome=outcome) for d in data
+    ]
     dataset = ConcatDataset(datasets)
     if len(dataset) == 0:
         raise ValueError(f"no items in {data}")
@@ -249,6 +254,7 @@ def pretrain(
             "train_seconds": spent,
             "items": len(dataset),
             "data": list(data),
+            "outcome": outcome,
             "mae": dataclasses.asdict(mae),
         }
         save_pretrained(run_dir / ENCODER_FILE, model.encoder, {"epoch": epoch})
@@ -271,6 +277,14 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--mask_ratio", type=float, default=MaeConfig.mask_ratio)
     parser.add_argument("--num_viewpoints", type=int, default=AugmentConfig.num_viewpoints)
     parser.add_argument("--num_workers", type=int, default=1)
+    parser.add_argument(
+        "--outcome",
+        choices=OUTCOMES,
+        default="any",
+        help="which rollouts' scenes to learn from (failures are unlabelled scenes for free; "
+        "use 'failure' to keep the supervised rollouts' scenes out of pretraining)",
+    )
+    parser.add_argument("--items_per_epoch", type=int, help="random items per epoch (default: all)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--debug", action="store_true", help="tiny run, finishes in seconds")
     parser.add_argument("--no_progress", action="store_true")
@@ -284,7 +298,8 @@ def main(argv: list[str] | None = None) -> Path:
         epochs=1 if args.debug else args.epochs,
         batch_size=4 if args.debug else args.batch_size,
         max_minutes=args.max_minutes if args.max_minutes > 0 else None,
-        max_items_per_epoch=8 if args.debug else None,
+        max_items_per_epoch=8 if args.debug else args.items_per_epoch,
+        outcome=args.outcome,
         num_workers=0 if args.debug else args.num_workers,
         seed=args.seed,
         progress=not args.no_progress,

@@ -7,28 +7,42 @@ anchors its voxels at the cloud's own min bound and emits them in hash-map order
 between platforms, isl-org/Open3D#1906); ours uses a world-anchored lattice (voxel k covers
 [k·s, (k+1)·s)), so two captures of the same surface fall into the same voxels, and emits voxels
 in sorted key order. Output equals Open3D's when their lattices coincide (tested).
-`remove_statistical_outliers` uses Open3D's kNN implementation.
+`remove_statistical_outliers` uses Open3D's kNN implementation. `grid_inlier_mask` is a
+radius-style outlier rule on a lattice (no tree, ~1 ms for 8192 points): N2M inference uses it.
 """
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import open3d as o3d
 
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 
-_KEY_BITS = 21  # per axis; 2**21 voxels of 1 cm span ~21 km, far beyond any scene.
+_KEY_BITS = 21  # per axis: keys cover ±2**20 voxels (±10 km at 1 cm) around the world origin.
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
 
 
 def voxel_keys(xyz: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """int64 key of the world-anchored voxel that holds each point (same key ⇔ same voxel)."""
+    """int64 key of the world-anchored voxel that holds each point (same key ⇔ same voxel).
+
+    Keys order voxels lexicographically by (i, j, k) and adding
+    `voxel_key_offset(di, dj, dk)` to a key gives its neighbour's key."""
     idx = np.floor(np.asarray(xyz, dtype=np.float64) / voxel_size_m).astype(np.int64)
-    idx -= idx.min(axis=0)
-    if idx.size and idx.max() >= (1 << _KEY_BITS):
+    idx += _KEY_OFFSET
+    # One flat min/max (a per-axis reduction over an (N, 3) array is ~10x slower); the margin
+    # of 1 keeps neighbour keys (±1 per axis) inside the packing.
+    if idx.size and (idx.min() < 1 or idx.max() >= (1 << _KEY_BITS) - 1):
         raise ValueError(
-            f"cloud spans more than {1 << _KEY_BITS} voxels of {voxel_size_m} m along an axis"
+            f"cloud reaches beyond {_KEY_OFFSET - 1} voxels of {voxel_size_m} m from the origin"
         )
     return (idx[:, 0] << (2 * _KEY_BITS)) | (idx[:, 1] << _KEY_BITS) | idx[:, 2]
+
+
+def voxel_key_offset(di: int, dj: int, dk: int) -> int:
+    """What to add to a `voxel_keys` key for the voxel (di, dj, dk) away (|d| <= 1 per axis)."""
+    return (di << (2 * _KEY_BITS)) + (dj << _KEY_BITS) + dk
 
 
 def voxel_downsample(cloud: PointCloudXYZRGB, voxel_size_m: float) -> PointCloudXYZRGB:
@@ -55,6 +69,56 @@ def voxel_downsample(cloud: PointCloudXYZRGB, voxel_size_m: float) -> PointCloud
         (xyz / counts).astype(np.float32),
         np.clip(np.rint(rgb / counts), 0, 255).astype(np.uint8),
     )
+
+
+_NEIGHBOUR_BLOCK = tuple(itertools.product((-1, 0, 1), repeat=3))
+
+
+def grid_inlier_mask(
+    xyz: np.ndarray, cell_m: float, min_neighbors: int, max_dense_cells: int = 4_000_000
+) -> np.ndarray:
+    """(N,) bool: True for points with at least `min_neighbors` *other* points in the 3×3×3
+    block of world-anchored cells (side `cell_m`) around their own cell.
+
+    A radius outlier rule on a lattice: every other point within `cell_m` along each axis is
+    counted, none farther than 2·`cell_m` along some axis. The counts are box sums over a
+    dense count grid of the points' bounding box (cumulative neighbour sums along each axis);
+    when that box would exceed `max_dense_cells`, over sorted cell keys instead (same answer,
+    a few times slower).
+    """
+    if not cell_m > 0:
+        raise ValueError(f"cell_m must be > 0, got {cell_m}")
+    if min_neighbors < 1:
+        raise ValueError(f"min_neighbors must be >= 1, got {min_neighbors}")
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    if len(xyz) == 0:
+        return np.zeros(0, dtype=bool)
+    idx = np.floor(xyz / cell_m).astype(np.int64)
+    # A one-cell border so that every neighbour of an occupied cell is inside the box.
+    idx -= idx.min(axis=0) - 1
+    shape = idx.max(axis=0) + 2
+    if int(np.prod(shape)) <= max_dense_cells:
+        flat = (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]
+        counts = np.bincount(flat, minlength=int(np.prod(shape))).astype(np.int32)
+        block = counts.reshape(tuple(shape))
+        for axis in range(3):
+            summed = block.copy()
+            lower = [slice(None)] * 3
+            upper = [slice(None)] * 3
+            lower[axis], upper[axis] = slice(1, None), slice(None, -1)
+            summed[tuple(lower)] += block[tuple(upper)]
+            summed[tuple(upper)] += block[tuple(lower)]
+            block = summed
+        neighbours = block.reshape(-1)[flat] - 1
+    else:
+        keys = voxel_keys(xyz, cell_m)
+        cells, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        offsets = np.array([voxel_key_offset(*d) for d in _NEIGHBOUR_BLOCK], dtype=np.int64)
+        wanted = (cells[:, None] + offsets).reshape(-1)
+        at = np.minimum(np.searchsorted(cells, wanted), len(cells) - 1)
+        found = np.where(cells[at] == wanted, counts[at], 0)
+        neighbours = found.reshape(len(cells), len(offsets)).sum(axis=1)[inverse] - 1
+    return neighbours >= min_neighbors
 
 
 def statistical_inlier_index(

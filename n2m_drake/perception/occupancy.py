@@ -228,6 +228,31 @@ def footprint_spans(
     return tuple(spans)
 
 
+@functools.lru_cache(maxsize=64)
+def _span_offsets(
+    footprint: Footprint,
+    resolution_m: float,
+    num_yaw_bins: int,
+    yaw_margin_m: float,
+    row_stride: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(num_bins, max_rows) flat prefix-sum offsets [lo, hi) of `footprint_spans` runs in a
+    padded grid whose rows are `row_stride` apart; cached because a local grid of the same
+    width (N2M inference checks a few candidates per call) reuses them. Empty padding runs
+    have lo == hi, so they add 0. Read-only."""
+    spans = footprint_spans(footprint, resolution_m, num_yaw_bins, yaw_margin_m)
+    num_rows = max(len(s) for s in spans)
+    off_lo = np.zeros((len(spans), num_rows), dtype=np.int64)
+    off_hi = np.zeros((len(spans), num_rows), dtype=np.int64)
+    for b, s in enumerate(spans):
+        di, lo, hi = s[:, 0], s[:, 1], s[:, 2]
+        off_lo[b, : len(s)] = di * row_stride + lo
+        off_hi[b, : len(s)] = di * row_stride + hi + 1
+    off_lo.setflags(write=False)
+    off_hi.setflags(write=False)
+    return off_lo, off_hi
+
+
 class FootprintChecker:
     """Footprint-vs-grid collision checks through a per-yaw-bin lookup.
 
@@ -279,14 +304,13 @@ class FootprintChecker:
         prefix = np.zeros((padded.shape[0], padded.shape[1] + 1), dtype=np.int32)
         np.cumsum(padded, axis=1, out=prefix[:, 1:])
         self._prefix_flat = prefix.reshape(-1)
-        num_rows = max(len(s) for s in spans)
-        # Empty padding runs have lo == hi offsets, so they add 0.
-        self._off_lo = np.zeros((self.num_yaw_bins, num_rows), dtype=np.int64)
-        self._off_hi = np.zeros((self.num_yaw_bins, num_rows), dtype=np.int64)
-        for b, s in enumerate(spans):
-            di, lo, hi = s[:, 0], s[:, 1], s[:, 2]
-            self._off_lo[b, : len(s)] = di * self._row_stride + lo
-            self._off_hi[b, : len(s)] = di * self._row_stride + hi + 1
+        self._off_lo, self._off_hi = _span_offsets(
+            self.footprint,
+            float(grid.resolution_m),
+            self.num_yaw_bins,
+            float(self.yaw_margin_m),
+            self._row_stride,
+        )
         # Per-bin row views: indexing a list is cheaper than slicing a 2D array per call.
         self._off_lo_rows = list(self._off_lo)
         self._off_hi_rows = list(self._off_hi)

@@ -26,13 +26,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from n2m_drake.paths import ARTIFACTS_DIR
 from n2m_drake.policies.rollout import StartPose
 from n2m_drake.policies.trials import PolicySpec, TrialSpec, run_trials, wilson_interval
 from n2m_drake.runs import make_run_dir, write_json
 from n2m_drake.tasks import make_task, task_names
 from n2m_drake.tasks.regions import REGIONS
 
-ARTIFACTS = Path(__file__).resolve().parent.parent.parent / "artifacts"
 DEFAULT_POLICY = "cnn"
 
 
@@ -43,7 +43,7 @@ def resolve_policy(task: str, policy: str | None) -> PolicySpec:
     policy = policy or DEFAULT_POLICY
     path = Path(policy)
     if path.suffix != ".pt":
-        path = ARTIFACTS / "policies" / task / f"{policy}.pt"
+        path = ARTIFACTS_DIR / "policies" / task / f"{policy}.pt"
     if not path.is_file():
         raise FileNotFoundError(f"no policy checkpoint at {path} (train one with policies.train)")
     return PolicySpec("learned", str(path))

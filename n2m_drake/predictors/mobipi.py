@@ -36,14 +36,13 @@ from pathlib import Path
 import numpy as np
 
 from n2m_drake.control.base import wrap_angle
-from n2m_drake.models import MODELS_DIR
+from n2m_drake.paths import repo_path
 from n2m_drake.predictors.base import Observation, PosePrediction
 from n2m_drake.predictors.config import MobiPi
 from n2m_drake.predictors.reach_targets import reach_targets, region_frame
 from n2m_drake.predictors.simple import footprint_checker
 from n2m_drake.tasks.regions import TASK_AREA, Region
 
-REPO_ROOT = MODELS_DIR.parent
 # ``paper_budget: true``: 300 evaluations (50 random + 250 LCB), our stand-in for the
 # paper's far larger search budget (hundreds of renders on a GPU).
 PAPER_NUM_INITIAL = 50
@@ -52,11 +51,6 @@ PAPER_NUM_ITERATIONS = 250
 # (rendered views of the scene score 0.5–0.95), without the jump a worst-case value puts into
 # the surrogate.
 FAILED_COST = 0.0
-
-
-def _resolve(path: str) -> Path:
-    p = Path(path)
-    return p if p.is_absolute() or p.exists() else REPO_ROOT / p
 
 
 # -- the policy camera --------------------------------------------------------------------
@@ -193,7 +187,7 @@ class PolicyEncoderFeatures:
         from n2m_drake.policies.registry import load_policy
 
         self._torch = torch
-        policy = load_policy(_resolve(str(checkpoint)))  # CheckpointError names the file.
+        policy = load_policy(repo_path(checkpoint))  # CheckpointError names the file.
         self.stem = policy.network.stem.eval()
         self.image_size = policy.image_size
         self.checkpoint = str(checkpoint)
@@ -241,7 +235,7 @@ def load_reference_images(demos: str | Path, num: int = 50) -> np.ndarray:
     """First frames (R, H, W, 3) of up to ``num`` successful demos, evenly spread."""
     from n2m_drake.policies.demos import load_demos
 
-    episodes, _ = load_demos(_resolve(str(demos)))
+    episodes, _ = load_demos(repo_path(demos))
     if not episodes:
         raise ValueError(f"MobiPi.demos: no successful episodes in {demos}")
     pick = np.unique(np.linspace(0, len(episodes) - 1, min(num, len(episodes))).astype(int))

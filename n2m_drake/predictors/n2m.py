@@ -7,23 +7,15 @@ the observation's cloud and base pose (no target hint, no ground truth).
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
 from n2m_drake.n2m.inference import InferenceConfig, N2MInference
 from n2m_drake.n2m.model import load_checkpoint
+from n2m_drake.paths import repo_path
 from n2m_drake.predictors.base import Observation, PosePrediction
 from n2m_drake.predictors.config import N2M
 from n2m_drake.tasks import stages
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def resolve_checkpoint(path: str) -> Path:
-    """A checkpoint path as the scenario gives it: absolute, or relative to the repo root."""
-    p = Path(path)
-    return p if p.is_absolute() else REPO_ROOT / p
 
 
 class N2MPredictor:
@@ -40,7 +32,7 @@ class N2MPredictor:
         if not config.checkpoint:
             raise ValueError("N2MPredictor needs config.checkpoint")
         self.config = config
-        path = resolve_checkpoint(config.checkpoint)
+        path = repo_path(config.checkpoint)
         loaded = load_checkpoint(path)
         trained_for = loaded.extra.get("task")
         if task is not None and trained_for is not None and trained_for not in stages(task):

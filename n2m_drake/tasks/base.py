@@ -11,14 +11,13 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from pydrake.multibody.tree import BodyIndex
 
+from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.scenario import Scenario, load_scenario
 
-DIAGRAMS_DIR = Path(__file__).resolve().parent.parent.parent / "diagrams"
 # Robot bodies allowed to touch the scene (they do the manipulating).
 MANIPULATING_BODIES = ("panda_leftfinger", "panda_rightfinger", "panda_hand")
 

@@ -89,6 +89,19 @@ def test_split_is_by_rollout(tmp_path, rollout_factory):
     assert (a, b) == split_rollouts(list(range(10)), 0.2, seed=3) and len(b) == 2
 
 
+def test_outcome_selects_failed_rollouts_for_pretraining(tmp_path, rollout_factory):
+    rollout_factory(tmp_path, 6, fail_every=3)  # rollouts 2 and 5 fail
+
+    def indices(outcome):
+        return N2MDataset(tmp_path, split="all", config=CONFIG, outcome=outcome).rollout_indices
+
+    assert indices("success") == [0, 1, 3, 4]
+    assert indices("failure") == [2, 5]
+    assert indices("any") == list(range(6))
+    with pytest.raises(ValueError, match="outcome"):
+        N2MDataset(tmp_path, outcome="won")
+
+
 def test_items_are_deterministic_and_labels_round_trip(tmp_path, rollout_factory):
     rollouts = rollout_factory(tmp_path, 2)
     a = N2MDataset(tmp_path, split="all", config=CONFIG)

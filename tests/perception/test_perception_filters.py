@@ -7,9 +7,11 @@ import pytest
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import (
     crop_box,
+    grid_inlier_mask,
     remove_statistical_outliers,
     statistical_inlier_index,
     voxel_downsample,
+    voxel_keys,
 )
 from n2m_drake.perception.stitch import capture_base_poses, capture_yaws, stitch
 
@@ -133,3 +135,47 @@ def test_stitch_overlapping_captures_does_not_double_density():
     merged = stitch([a, b], voxel_size_m=0.02)
     assert len(merged) == len(alone)
     assert len(stitch([a, b], voxel_size_m=None)) == 24_000
+
+
+def _brute_force_block_neighbours(xyz: np.ndarray, cell_m: float) -> np.ndarray:
+    cells = np.floor(xyz / cell_m).astype(np.int64)
+    near = np.abs(cells[:, None, :] - cells[None, :, :]).max(axis=2) <= 1
+    return near.sum(axis=1) - 1
+
+
+@pytest.mark.parametrize("max_dense_cells", [4_000_000, 0])  # dense grid, sorted keys
+def test_grid_inlier_mask_counts_the_neighbour_block(max_dense_cells):
+    rng = np.random.default_rng(3)
+    dense = rng.uniform(-0.3, 0.3, (400, 3))
+    lone = np.array([[2.0, 2.0, 2.0], [2.05, 2.0, 2.0], [-3.0, 1.0, 0.5]])
+    xyz = np.concatenate([dense, lone, rng.uniform(-1.5, 1.5, (200, 3))])
+    expected = _brute_force_block_neighbours(xyz, 0.08)
+    for m in (1, 2, 5):
+        mask = grid_inlier_mask(xyz, 0.08, m, max_dense_cells=max_dense_cells)
+        np.testing.assert_array_equal(mask, expected >= m)
+    mask = grid_inlier_mask(xyz, 0.08, 1, max_dense_cells=max_dense_cells)
+    assert mask[:400].all() and list(mask[400:403]) == [True, True, False]
+    # A point exactly one cell away per axis counts; two cells away does not.
+    pair = np.array([[0.01, 0.01, 0.01], [0.17, 0.01, 0.01], [0.09, 0.09, 0.09]])
+    np.testing.assert_array_equal(
+        grid_inlier_mask(pair, 0.08, 1, max_dense_cells), [True, True, True]
+    )
+    np.testing.assert_array_equal(
+        grid_inlier_mask(pair[:2], 0.08, 1, max_dense_cells), [False, False]
+    )
+
+
+def test_grid_inlier_mask_rejects_bad_settings():
+    assert grid_inlier_mask(np.zeros((0, 3)), 0.1, 1).shape == (0,)
+    with pytest.raises(ValueError, match="cell_m"):
+        grid_inlier_mask(np.zeros((2, 3)), 0.0, 1)
+    with pytest.raises(ValueError, match="min_neighbors"):
+        grid_inlier_mask(np.zeros((2, 3)), 0.1, 0)
+
+
+def test_voxel_keys_are_world_anchored_and_bounded():
+    a = voxel_keys(np.array([[0.011, -0.009, 5.005]]), 0.01)
+    b = voxel_keys(np.array([[0.019, -0.001, 5.009], [0.0, 0.0, 0.0]]), 0.01)
+    assert a[0] == b[0] and b[1] != a[0]
+    with pytest.raises(ValueError, match="beyond"):
+        voxel_keys(np.array([[1e5, 0.0, 0.0]]), 0.01)

@@ -6,7 +6,11 @@ never of views, so no scene is on both sides), and for each rollout selects its 
 (`augment.select_viewpoints`: ~1 s per rollout; cached on disk with `cache_dir`). An item is
 one kept viewpoint: it is rendered on demand (a few ms) and turned into a sample by
 `augment.make_sample`, with a generator seeded by (config.seed, rollout index, view, epoch) —
-the same index gives the same sample until `set_epoch` changes the epoch. Items are dicts:
+the same index gives the same sample until `set_epoch` changes the epoch. With
+``outcome="failure"`` (or ``"any"``) it loads the failed rollouts instead (or as well): their
+"label" is the pose the policy failed from, so they are not N2M training data, but their scene
+clouds are free, unlabelled data for self-supervised pretraining (`n2m.pretrain`). Items are
+dicts:
 
 =============  ===========  ===========================================================
 key            shape        meaning
@@ -50,6 +54,7 @@ from n2m_drake.runs import write_atomic
 VIEW_STREAM = 21
 SAMPLE_STREAM = 22
 SPLITS = ("train", "val", "all")
+OUTCOMES = ("success", "failure", "any")
 # Config fields that decide the viewpoint selection (the rest only affect samples).
 _VIEW_FIELDS = (
     "num_viewpoints",
@@ -91,17 +96,21 @@ class N2MDataset(Dataset):
         lenient: bool = False,
         cache_dir: str | os.PathLike | None = None,
         max_rollouts: int | None = None,
+        outcome: str = "success",
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if outcome not in OUTCOMES:
+            raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
         self.root = Path(root)
         self.config = config if config is not None else AugmentConfig()
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.epoch = 0
         self.errors: list[str] = []
         manifest = read_manifest(self.root)
+        wanted = {"success": (True,), "failure": (False,), "any": (True, False)}[outcome]
         entries = sorted(
-            (e for e in manifest["rollouts"] if e["success"] and e.get("file")),
+            (e for e in manifest["rollouts"] if bool(e["success"]) in wanted and e.get("file")),
             key=lambda e: e["index"],
         )
         if max_rollouts is not None:
