@@ -140,6 +140,49 @@ def n2m_table(root: Path) -> list[str]:
     ]
 
 
+def pretraining_table(root: Path) -> list[str]:
+    """The pretrained-vs-scratch ablation (``artifacts/checkpoints/ablation/<task>_<variant>``,
+    same data, split, seed and epochs; only the encoder's initial weights differ)."""
+    rows, commands = [], []
+    for path in sorted((root / "artifacts" / "checkpoints" / "ablation").glob("*.pt")):
+        train = _load(path.with_suffix(".metrics.json"))
+        config = _load(path.with_suffix(".config.json"))
+        ev = _load(path.with_suffix(".eval.json"))
+        if not train or not config or not ev:
+            continue
+        e, pretrained = ev["summary"], config.get("pretrained")
+        mae = _load((root / pretrained).with_name("metrics.json")) if pretrained else None
+        init = "random"
+        if pretrained:
+            init = f"Point-MAE `{pretrained}`"
+            if mae:
+                init += (
+                    f" ({len(mae['history'])} epochs on {mae['items']} {mae.get('outcome', '')} "
+                    f"views, Chamfer {mae['history'][0]['chamfer']:.2f} → "
+                    f"{mae['history'][-1]['chamfer']:.2f})"
+                )
+        rows.append(
+            f"| {e['task']} | {init} | {train['epochs_done']} "
+            f"({train['train_seconds'] / 60:.1f} min) | {e['nll_mean']:.2f} | "
+            f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
+            f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+            f"{e['n2m_dist_label_m_median']:.3f} m |"
+        )
+        commands += [f"- `{train.get('command', '')}`; `{e.get('command', '')}`"]
+    if not rows:
+        return ["_No pretraining ablation yet._"]
+    return [
+        "Held-out rollouts as above; the same data, split, seed and number of epochs for both.",
+        "",
+        "| task | encoder initialisation | epochs (time) | held-out NLL | N2M pose → nearest "
+        "success | N2M pose → its own label |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+        *commands,
+    ]
+
+
 def reposition_table(root: Path) -> list[str]:
     """Closed-loop trials (`experiments.reposition`): the policy from each predictor's pose."""
     lines = []
@@ -159,6 +202,7 @@ def render(root: Path = ROOT) -> str:
     lines += ["### Learned policies at their reference pose", "", *policy_table(root), ""]
     lines += ["### Pose sensitivity (success maps)", "", *success_map_lines(root)]
     lines += ["", "### N2M: held-out evaluation of the shipped checkpoints", "", *n2m_table(root)]
+    lines += ["", "### N2M: self-supervised pretraining ablation", "", *pretraining_table(root)]
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
     return "\n".join(lines).rstrip() + "\n"
 

@@ -180,7 +180,7 @@ def validate(model: N2MNet, loader, bf16: bool = True) -> dict[str, float]:
     nll, pos, yaw = [], [], []
     for collated in loader:
         batch = to_batch(collated)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
             params = model(batch.points, batch.groups)
         nll.append(params.nll(batch.poses).numpy())
         p, y = mode_errors(params, batch.poses)
@@ -283,13 +283,16 @@ def train(
             load_pretrained_encoder(model, config.pretrained)
         if config.init_from_labels and len(train_ds.rollouts) >= config.model.head.num_components:
             model.head.initialize_from_poses(_sample_labels(train_ds, seed=config.seed))
+    # The validation samples are fixed (epoch 0's draws): render and group them once.
     val_ds.set_epoch(0)
-    val_loader = make_dataloader(
-        val_ds,
-        batch_size=config.batch_size,
-        shuffle=False,
-        num_workers=config.num_workers,
-        collate_fn=collate_fn,
+    val_batches = list(
+        make_dataloader(
+            val_ds,
+            batch_size=config.batch_size,
+            shuffle=False,
+            num_workers=config.num_workers,
+            collate_fn=collate_fn,
+        )
     )
     budget_s = config.max_minutes * 60.0 if config.max_minutes else None
     print(
@@ -317,7 +320,7 @@ def train(
         optim = dataclasses.replace(config.optim, max_steps=planned_epochs * steps_per_epoch)
         result = fit(model, batches, config.loss, optim, optimizer, start_step=step)
         step += result.steps
-        val = validate(model, val_loader, config.optim.bf16_autocast)
+        val = validate(model, val_batches, config.optim.bf16_autocast)
         epoch_s = time.perf_counter() - t0
         train_seconds += epoch_s
         means = {k: float(np.mean([h[k] for h in result.history])) for k in result.history[0]}
