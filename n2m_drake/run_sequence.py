@@ -32,8 +32,8 @@ from pydrake.systems.framework import DiagramBuilder
 
 from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
-from n2m_drake.runs import make_run_dir, write_atomic, write_json
-from n2m_drake.scenario import TASKS, load_scenario, scenario_to_yaml
+from n2m_drake.scenario import TASKS, load_scenario
+from n2m_drake.simulate import write_run_dir
 from n2m_drake.station import build_station
 
 FIRST_STAGE = {"pick_drop": "pick"}
@@ -121,14 +121,7 @@ def run(scenario, *, duration_s: float, output_dir: Path | None, meshcat_html: b
         "scene_offsets": station.scene_offsets,
     }
     if output_dir is not None:
-        run_dir = make_run_dir(output_dir, scenario.task, "sequence", scenario.seed)
-        write_atomic(run_dir / "scenario.yaml", scenario_to_yaml(scenario))
-        cloud.to_npz(run_dir / "cloud.npz")
-        if meshcat is not None:
-            station.visualizer.StopRecording()
-            station.visualizer.PublishRecording()
-            write_atomic(run_dir / "meshcat.html", meshcat.StaticHtml())
-        write_json(run_dir / "metrics.json", metrics)
+        run_dir = write_run_dir(output_dir, "sequence", scenario, station, cloud, metrics, meshcat)
         metrics["run_dir"] = str(run_dir)
     return metrics
 

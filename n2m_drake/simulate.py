@@ -23,6 +23,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Adder, ConstantVectorSource, Sine
 
+from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.runs import make_run_dir, write_atomic, write_json
 from n2m_drake.scenario import Scenario, load_scenario, scenario_to_yaml
 from n2m_drake.station import Station, build_station
@@ -91,8 +92,7 @@ def simulate(
     )
     simulator.Initialize()
     if meshcat is not None:
-        visualizer = station.visualizer
-        visualizer.StartRecording(False)
+        station.visualizer.StartRecording(False)
     t1 = time.perf_counter()
     simulator.AdvanceTo(duration_s)
     wall_time_s = time.perf_counter() - t1
@@ -113,15 +113,31 @@ def simulate(
     }
     run_dir = None
     if output_dir is not None:
-        run_dir = make_run_dir(output_dir, scenario.task, label, scenario.seed)
-        write_atomic(run_dir / "scenario.yaml", scenario_to_yaml(scenario))
-        cloud.to_npz(run_dir / "cloud.npz")
-        if meshcat is not None:
-            visualizer.StopRecording()
-            visualizer.PublishRecording()
-            write_atomic(run_dir / "meshcat.html", meshcat.StaticHtml())
-        write_json(run_dir / "metrics.json", metrics)
+        run_dir = write_run_dir(output_dir, label, scenario, station, cloud, metrics, meshcat)
     return SimulationResult(station=station, metrics=metrics, run_dir=run_dir)
+
+
+def write_run_dir(
+    output_dir: str | Path,
+    label: str,
+    scenario: Scenario,
+    station: Station,
+    cloud: PointCloudXYZRGB,
+    metrics: dict,
+    meshcat: Meshcat | None = None,
+) -> Path:
+    """A new run directory ``output_dir/<date>/<time>_<task>_<label>_s<seed>/`` holding
+    ``scenario.yaml``, ``cloud.npz``, ``metrics.json`` and, when `meshcat` recorded the run
+    (`station.visualizer`), a self-contained ``meshcat.html``; every file written atomically."""
+    run_dir = make_run_dir(output_dir, scenario.task, label, scenario.seed)
+    write_atomic(run_dir / "scenario.yaml", scenario_to_yaml(scenario))
+    cloud.to_npz(run_dir / "cloud.npz")
+    if meshcat is not None:
+        station.visualizer.StopRecording()
+        station.visualizer.PublishRecording()
+        write_atomic(run_dir / "meshcat.html", meshcat.StaticHtml())
+    write_json(run_dir / "metrics.json", metrics)
+    return run_dir
 
 
 def add_scenario_args(parser: argparse.ArgumentParser) -> None:

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import Dataset, Subset
 
 from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader
@@ -97,7 +98,10 @@ class RunConfig:
         max_minutes: time budget (None: unbounded).
         num_workers: DataLoader workers (0: load in the main process).
         max_rollouts: use only the first successful rollouts (None: all).
-        max_items_per_epoch: cap the items per epoch (None: every kept viewpoint once).
+        max_items_per_epoch: cap the items per epoch (None: every kept viewpoint once); each
+            epoch then trains on a fresh random subset.
+        max_val_items: validate on a fixed, seeded subset of this many validation items
+            (None: all); they are rendered once and kept in memory (~200 kB each).
         pretrained: encoder weights from `n2m_drake.n2m.pretrain` (None: random init).
         init_from_labels: start the head at k-means clusters of training labels.
     """
@@ -117,6 +121,7 @@ class RunConfig:
     num_workers: int = 1
     max_rollouts: int | None = None
     max_items_per_epoch: int | None = None
+    max_val_items: int | None = 1024
     pretrained: str | None = None
     init_from_labels: bool = True
 
@@ -285,9 +290,13 @@ def train(
             model.head.initialize_from_poses(_sample_labels(train_ds, seed=config.seed))
     # The validation samples are fixed (epoch 0's draws): render and group them once.
     val_ds.set_epoch(0)
+    val_items: Dataset = val_ds
+    if config.max_val_items is not None and len(val_ds) > config.max_val_items:
+        keep = np.random.default_rng(config.seed).choice(len(val_ds), config.max_val_items, False)
+        val_items = Subset(val_ds, sorted(int(i) for i in keep))
     val_batches = list(
         make_dataloader(
-            val_ds,
+            val_items,  # type: ignore[arg-type]
             batch_size=config.batch_size,
             shuffle=False,
             num_workers=config.num_workers,
@@ -427,6 +436,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--val_fraction", type=float, default=0.2)
     parser.add_argument("--max_rollouts", type=int, help="use the first N successful rollouts")
     parser.add_argument(
+        "--items_per_epoch", type=int, help="random training items per epoch (default: all)"
+    )
+    parser.add_argument(
+        "--max_val_items", type=int, default=RunConfig.max_val_items,
+        help="fixed random subset of the validation items (<= 0: all)",
+    )  # fmt: skip
+    parser.add_argument(
         "--num_workers", type=int, default=2, help="DataLoader workers (loading is the bottleneck)"
     )
     parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
@@ -462,7 +478,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         max_minutes=args.max_minutes if args.max_minutes and args.max_minutes > 0 else None,
         num_workers=debug.get("num_workers", args.num_workers),
         max_rollouts=debug.get("max_rollouts", args.max_rollouts),
-        max_items_per_epoch=debug.get("max_items_per_epoch"),
+        max_items_per_epoch=debug.get("max_items_per_epoch", args.items_per_epoch),
+        max_val_items=args.max_val_items if args.max_val_items and args.max_val_items > 0 else None,
         pretrained=args.pretrained,
     )
 

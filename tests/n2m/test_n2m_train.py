@@ -95,6 +95,19 @@ def test_training_lowers_the_validation_nll(tmp_path, rollout_factory):
     assert nll[-1] < nll[0] - 1.0
 
 
+def test_validation_subset_is_capped_and_fixed(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 5)
+    runs = []
+    for name, cap in (("a", 2), ("b", 2), ("all", None)):
+        run = tmp_path / "o" / "d" / name
+        run.mkdir(parents=True)
+        config = small_config(tmp_path / "data", epochs=2, max_val_items=cap)
+        runs.append(train_module.train(config, run, progress=False)["history"])
+    a, b, every = runs
+    assert [h["val_items"] for h in a] == [2, 2] and every[0]["val_items"] > 2
+    assert [h["val_nll"] for h in a] == [h["val_nll"] for h in b]
+
+
 def test_chamfer_distance():
     rng = np.random.default_rng(0)
     a = torch.from_numpy(rng.normal(size=(2, 16, 3)))
