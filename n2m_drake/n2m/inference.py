@@ -4,16 +4,17 @@
 
 1. **filter** — the cloud (world frame, robot pixels already removed) is expressed in the
    current base frame B (the frame the network was trained in: a sample's frame is a robot
-   frame), reduced to one point per 2 cm voxel, and `num_points` points are drawn (seeded;
-   with replacement when fewer remain) — the same voxel size and point count as the training
-   samples (`AugmentConfig`); drawn points that are isolated (fewer than 2 others within
+   frame), reduced to one point per 2 cm voxel (the mean of its points), and `num_points`
+   voxels are drawn (seeded; with replacement when fewer remain) — the same voxel size and
+   point count as the training samples (`AugmentConfig`); drawn points that are isolated (fewer than 2 others within
    8 cm, `perception.filters.grid_inlier_mask`) are replaced by redraws among the rest.
 2. **forward** — FPS + kNN grouping and the network (bf16 autocast, one sample).
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density; all
    mapped to world.
 4. **footprint** — the first candidate whose base rectangle is free in the 2 cm occupancy
-   grid of the filtered cloud (points 5 cm – 2 m above the floor) is returned. When none is
+   grid of the observation cloud (points 5 cm – 2 m above the floor; 2 cm voxel means
+   fall in the same cells as their points) is returned. When none is
    free the result says so (`collision_free=False`, pose = the best mode mean).
 
 Every stage is timed (`InferenceResult.timing_ms`); the `n2m` bench section reports them.
@@ -31,7 +32,7 @@ from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
-from n2m_drake.perception.filters import grid_inlier_mask, voxel_downsample
+from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 
 
@@ -128,34 +129,37 @@ class N2MInference:
         """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`)."""
         return cls(load_checkpoint(path).model, config)
 
-    def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray):
-        """(points (num_points, 6) float32 in B, the voxel-filtered cloud in world).
+    def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray) -> np.ndarray:
+        """The network's input: (num_points, 6) float32, xyz in B and rgb in [0, 1].
 
-        The outlier rule runs on the drawn points (the density the network sees), ~1 ms,
-        instead of on the ~40k voxels of a head-camera view (most of a 320 × 240 view is far,
-        sparse surface): an outlier is replaced by a redraw among the inliers.
+        `num_points` voxels are drawn and only their means are computed (the other ~30k
+        voxels of a head-camera view are never used). The outlier rule runs on the drawn
+        points (the density the network sees), ~1 ms, instead of on all the voxels (most of a
+        320 × 240 view is far, sparse surface): an outlier is replaced by a redraw among the
+        inliers.
         """
         c = self.config
         if len(cloud_W) == 0:
             raise ValueError("N2M inference: the observation cloud is empty")
-        filtered = voxel_downsample(cloud_W, c.voxel_m) if c.voxel_m else cloud_W
         rng = np.random.default_rng(c.seed)
-        pick = _draw(rng, len(filtered), c.num_points)
-        xyz = filtered.xyz[pick]
+        if c.voxel_m:
+            voxels = VoxelGrid(cloud_W, c.voxel_m)
+            drawn = voxels.means(_draw(rng, voxels.num_voxels, c.num_points))
+        else:
+            drawn = cloud_W.select(_draw(rng, len(cloud_W), c.num_points))
         if c.outlier_min_neighbors > 0:
-            inlier = grid_inlier_mask(xyz, c.outlier_cell_m, c.outlier_min_neighbors)
+            inlier = grid_inlier_mask(drawn.xyz, c.outlier_cell_m, c.outlier_min_neighbors)
             if inlier.any() and not inlier.all():
-                kept = pick[inlier]
-                refill = kept[_draw(rng, len(kept), len(pick) - len(kept))]
-                pick = np.concatenate([kept, refill])
-                xyz = filtered.xyz[pick]
+                rows = np.flatnonzero(inlier)
+                refill = rows[_draw(rng, len(rows), c.num_points - len(rows))]
+                drawn = drawn.select(np.concatenate([rows, refill]))
         points = np.empty((c.num_points, 6), dtype=np.float32)
-        points[:, :3] = se2_apply(se2_inverse(X_WB), xyz)
-        points[:, 3:] = filtered.rgb[pick].astype(np.float32) / 255.0
-        return points, filtered
+        points[:, :3] = se2_apply(se2_inverse(X_WB), drawn.xyz)
+        points[:, 3:] = drawn.rgb.astype(np.float32) / 255.0
+        return points
 
-    def _free(self, filtered: PointCloudXYZRGB, poses_W: np.ndarray) -> np.ndarray:
-        """Footprint-free flags of `poses_W` in the occupancy grid of `filtered`, built only
+    def _free(self, cloud_W: PointCloudXYZRGB, poses_W: np.ndarray) -> np.ndarray:
+        """Footprint-free flags of `poses_W` in the occupancy grid of `cloud_W`, built only
         over the cells those footprints can touch (the checks are exact: cells outside it
         cannot matter) from the points in that area and height band."""
         c = self.config
@@ -165,11 +169,11 @@ class N2MInference:
         # ones in its cells), selected in float32 before the float64 copy it makes.
         x0, y0 = lo - c.occupancy_resolution_m
         x1, y1 = hi + c.occupancy_resolution_m
-        x, y, z = filtered.xyz.T
+        x, y, z = cloud_W.xyz.T
         near = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
         near &= (z >= c.occupancy_min_height_m) & (z <= c.occupancy_max_height_m)
         grid = OccupancyGrid.from_cloud(
-            filtered.xyz[near],
+            cloud_W.xyz[near],
             bounds=(lo, hi),
             resolution_m=c.occupancy_resolution_m,
             min_height_m=c.occupancy_min_height_m,
@@ -182,7 +186,7 @@ class N2MInference:
         c = self.config
         X_WB = np.asarray(X_WB, dtype=np.float64).reshape(3)
         t0 = time.perf_counter()
-        points, filtered = self.preprocess(cloud_W, X_WB)
+        points = self.preprocess(cloud_W, X_WB)
         t1 = time.perf_counter()
         groups = self.model.group([points])
         with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=c.bf16):
@@ -192,7 +196,7 @@ class N2MInference:
         candidates_W = modes_W
         t3 = time.perf_counter()
         sampling_s = t3 - t2
-        free = self._free(filtered, modes_W)
+        free = self._free(cloud_W, modes_W)
         footprint_s = time.perf_counter() - t3
         if not free.any() and c.num_samples > 0:
             # No mode mean is free: N samples, by decreasing density, after the means.
@@ -203,7 +207,7 @@ class N2MInference:
             samples_B = samples[0].numpy().astype(np.float64)[np.argsort(-density, kind="stable")]
             candidates_W = np.concatenate([modes_W, se2_compose(X_WB, samples_B)])
             t5 = time.perf_counter()
-            free = self._free(filtered, candidates_W)
+            free = self._free(cloud_W, candidates_W)
             sampling_s += t5 - t4
             footprint_s += time.perf_counter() - t5
         index = int(np.argmax(free)) if free.any() else None

@@ -49,26 +49,65 @@ def voxel_downsample(cloud: PointCloudXYZRGB, voxel_size_m: float) -> PointCloud
     """One point per occupied voxel of side `voxel_size_m`: the mean position and the mean
     colour (rounded) of the points in it. Voxels are world-anchored and emitted in key order,
     so the result does not depend on the input's point order (up to float rounding)."""
+    if len(cloud) == 0:
+        _check_voxel_size(voxel_size_m)
+        return PointCloudXYZRGB.empty()
+    return VoxelGrid(cloud, voxel_size_m).means()
+
+
+def _check_voxel_size(voxel_size_m: float) -> None:
     if not voxel_size_m > 0:
         raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m}")
-    if len(cloud) == 0:
-        return PointCloudXYZRGB.empty()
-    keys = voxel_keys(cloud.xyz, voxel_size_m)
-    # Sums per voxel by bincount over the voxel number of each point (~1.5x faster than a
-    # sort + reduceat over gathered float64 copies: the head-camera view is ~50k points and
-    # N2M inference has a 15 ms budget).
-    _, voxel, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    n = len(counts)
-    xyz = np.empty((n, 3))
-    rgb = np.empty((n, 3))
-    for j in range(3):
-        xyz[:, j] = np.bincount(voxel, weights=cloud.xyz[:, j], minlength=n)
-        rgb[:, j] = np.bincount(voxel, weights=cloud.rgb[:, j], minlength=n)
-    counts = counts[:, None]
-    return PointCloudXYZRGB(
-        (xyz / counts).astype(np.float32),
-        np.clip(np.rint(rgb / counts), 0, 255).astype(np.uint8),
-    )
+
+
+class VoxelGrid:
+    """The occupied voxels of a (non-empty) cloud, numbered 0 … `num_voxels` − 1 in key order
+    (the order `voxel_downsample` emits them), and their mean points on demand.
+
+    `means(voxels)` averages only the voxels asked for: N2M inference draws 8192 of the ~40k
+    voxels of a head-camera view and needs no others (its 15 ms budget).
+    """
+
+    def __init__(self, cloud: PointCloudXYZRGB, voxel_size_m: float) -> None:
+        _check_voxel_size(voxel_size_m)
+        if len(cloud) == 0:
+            raise ValueError("VoxelGrid: the cloud is empty")
+        self.cloud = cloud
+        _, self.voxel_of_point, self.counts = np.unique(
+            voxel_keys(cloud.xyz, voxel_size_m), return_inverse=True, return_counts=True
+        )
+
+    @property
+    def num_voxels(self) -> int:
+        return len(self.counts)
+
+    def means(self, voxels: np.ndarray | None = None) -> PointCloudXYZRGB:
+        """The mean point (position, rounded colour) of each voxel in `voxels` (indices, in that
+        order, repeats allowed; None: every voxel)."""
+        voxel, xyz_in, rgb_in = self.voxel_of_point, self.cloud.xyz, self.cloud.rgb
+        if voxels is None:
+            n, counts = self.num_voxels, self.counts
+        else:
+            wanted, back = np.unique(np.asarray(voxels, dtype=np.int64), return_inverse=True)
+            slot = np.full(self.num_voxels, -1, dtype=np.int64)
+            slot[wanted] = np.arange(len(wanted))
+            voxel = slot[voxel]
+            inside = voxel >= 0
+            voxel, xyz_in, rgb_in = voxel[inside], xyz_in[inside], rgb_in[inside]
+            n, counts = len(wanted), self.counts[wanted]
+        # Sums per voxel by bincount over the voxel number of each point (~1.5x faster than a
+        # sort + reduceat over gathered float64 copies).
+        xyz = np.empty((n, 3))
+        rgb = np.empty((n, 3))
+        for j in range(3):
+            xyz[:, j] = np.bincount(voxel, weights=xyz_in[:, j], minlength=n)
+            rgb[:, j] = np.bincount(voxel, weights=rgb_in[:, j], minlength=n)
+        counts = counts[:, None]
+        out = PointCloudXYZRGB(
+            (xyz / counts).astype(np.float32),
+            np.clip(np.rint(rgb / counts), 0, 255).astype(np.uint8),
+        )
+        return out if voxels is None else out.select(back)
 
 
 _NEIGHBOUR_BLOCK = tuple(itertools.product((-1, 0, 1), repeat=3))

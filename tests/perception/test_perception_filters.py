@@ -6,6 +6,7 @@ import pytest
 
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import (
+    VoxelGrid,
     crop_box,
     grid_inlier_mask,
     remove_statistical_outliers,
@@ -57,6 +58,19 @@ def test_voxel_downsample_is_order_independent_and_deterministic():
     np.testing.assert_allclose(a.xyz, b.xyz, atol=1e-6)
     np.testing.assert_array_equal(a.rgb, b.rgb)
     np.testing.assert_array_equal(voxel_downsample(cloud, 0.02).xyz, a.xyz)
+
+
+def test_voxel_grid_means_of_a_subset_equal_the_full_downsample():
+    cloud = _two_coloured_blobs(3000)
+    grid = VoxelGrid(cloud, 0.02)
+    full = voxel_downsample(cloud, 0.02)
+    assert grid.num_voxels == len(full)
+    some = np.random.default_rng(2).integers(0, grid.num_voxels, 50)  # repeats included
+    subset = grid.means(some)
+    np.testing.assert_allclose(subset.xyz, full.xyz[some], atol=1e-7)
+    np.testing.assert_array_equal(subset.rgb, full.rgb[some])
+    with pytest.raises(ValueError, match="empty"):
+        VoxelGrid(PointCloudXYZRGB.empty(), 0.02)
 
 
 def test_voxel_downsample_matches_open3d_when_lattices_coincide():
