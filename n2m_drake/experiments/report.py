@@ -140,6 +140,15 @@ def n2m_table(root: Path) -> list[str]:
     ]
 
 
+def _pretraining_metrics(root: Path, encoder: str) -> dict | None:
+    """`n2m.pretrain`'s metrics for an encoder path: the run's shipped copy
+    ``artifacts/checkpoints/pretrained/<run name>/`` (run directories live in the ignored
+    ``outputs/``), else the run directory itself."""
+    run = (root / encoder).parent
+    shipped = root / "artifacts" / "checkpoints" / "pretrained" / run.name / "metrics.json"
+    return _load(shipped) or _load(run / "metrics.json")
+
+
 def pretraining_table(root: Path) -> list[str]:
     """The pretrained-vs-scratch ablation (``artifacts/checkpoints/ablation/<task>_<variant>``,
     same data, split, seed and epochs; only the encoder's initial weights differ)."""
@@ -151,7 +160,7 @@ def pretraining_table(root: Path) -> list[str]:
         if not train or not config or not ev:
             continue
         e, pretrained = ev["summary"], config.get("pretrained")
-        mae = _load((root / pretrained).with_name("metrics.json")) if pretrained else None
+        mae = _pretraining_metrics(root, pretrained) if pretrained else None
         init = "random"
         if pretrained:
             init = f"Point-MAE `{pretrained}`"

@@ -253,6 +253,8 @@ def pretrain(
             "planned_epochs": planned,
             "train_seconds": spent,
             "items": len(dataset),
+            "items_per_epoch": items,
+            "rollouts": sum(len(ds.rollouts) for ds in datasets),
             "data": list(data),
             "outcome": outcome,
             "mae": dataclasses.asdict(mae),
