@@ -6,8 +6,9 @@
    current base frame B (the frame the network was trained in: a sample's frame is a robot
    frame), reduced to one point per 2 cm voxel (the mean of its points), and `num_points`
    voxels are drawn (seeded; with replacement when fewer remain) — the same voxel size and
-   point count as the training samples (`AugmentConfig`); drawn points that are isolated (fewer than 2 others within
-   8 cm, `perception.filters.grid_inlier_mask`) are replaced by redraws among the rest.
+   point count as the training samples (`AugmentConfig`); drawn points that are isolated
+   (fewer than 2 others within 8 cm, `perception.filters.grid_inlier_mask`) are replaced by
+   redraws among the rest.
 2. **forward** — FPS + kNN grouping and the network (bf16 autocast, one sample).
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density; all

@@ -34,7 +34,12 @@ from torch import Tensor, nn
 from torch.utils.data import ConcatDataset
 
 from n2m_drake.n2m.data.augment import AugmentConfig
-from n2m_drake.n2m.data.dataset import OUTCOMES, N2MDataset, make_dataloader
+from n2m_drake.n2m.data.dataset import (
+    OUTCOMES,
+    N2MDataset,
+    make_dataloader,
+    one_thread_beside_workers,
+)
 from n2m_drake.n2m.encoders import (
     PointBertConfig,
     PointBertEncoder,
@@ -185,6 +190,17 @@ def pretrain(
     (`N2MDataset`: "success", "failure" or "any"); an epoch is `max_items_per_epoch` random
     items (None: all of them); writes
     ``run_dir/encoder.pt`` (after every epoch) and ``metrics.json``; returns the metrics."""
+    with one_thread_beside_workers(num_workers):
+        return _pretrain(
+            data, run_dir, encoder_cfg, mae, optim, augment, epochs, batch_size, max_minutes,
+            max_items_per_epoch, num_workers, seed, progress, outcome,
+        )  # fmt: skip
+
+
+def _pretrain(
+    data, run_dir, encoder_cfg, mae, optim, augment, epochs, batch_size, max_minutes,
+    max_items_per_epoch, num_workers, seed, progress, outcome,
+) -> dict[str, Any]:  # fmt: skip
     from tqdm import tqdm
 
     from n2m_drake.n2m.train import collate

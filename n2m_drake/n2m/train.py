@@ -45,7 +45,7 @@ import torch
 from torch.utils.data import Dataset, Subset
 
 from n2m_drake.n2m.data.augment import AugmentConfig
-from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader
+from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader, one_thread_beside_workers
 from n2m_drake.n2m.data.render import RenderParams
 from n2m_drake.n2m.encoders import ENCODER_REGISTRY, encoder_config
 from n2m_drake.n2m.fitting import Batch, TrainConfig, fit, make_optimizer
@@ -254,6 +254,11 @@ def train(
 
     `stop_after_epochs` ends this call after that many epochs (the run stays resumable),
     as a kill between epochs would."""
+    with one_thread_beside_workers(config.num_workers):
+        return _train(config, run_dir, progress, resume, stop_after_epochs)
+
+
+def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, Any]:
     from tqdm import tqdm
 
     _check_task(config)

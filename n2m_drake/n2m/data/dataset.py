@@ -28,12 +28,14 @@ A corrupt or truncated rollout file raises `RolloutFormatError` naming it; with
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
 import json
 import os
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -237,6 +239,24 @@ class N2MDataset(Dataset):
 
 def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
+
+
+@contextlib.contextmanager
+def one_thread_beside_workers(num_workers: int) -> Iterator[None]:
+    """Run torch on one thread in this process while `num_workers` > 0 loader workers share
+    the cores (restored afterwards).
+
+    Measured on 2 cores: a 2-thread training process kept its second OpenMP thread at ~60 %
+    of a core (mostly spin-waiting between the many small ops), so the two loader workers got
+    ~0.9 core between them and loading, not the model, set the pace.
+    """
+    previous = torch.get_num_threads()
+    if num_workers > 0:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def make_dataloader(
