@@ -4,7 +4,7 @@ task: pick
 seed: 0
 robot:
   base:
-    start_pose: [0.30, 0.0, 0.0]
+    start_pose: [-0.40, 0.0, 0.0]
 directives:
 - add_model: {name: room, file: package://n2m_models/scene/room.sdf}
 - add_weld: {parent: world, child: room::room_link}
@@ -23,6 +23,9 @@ directives:
         # Long side pointing at the robot; the fingers close across the 5 cm side.
         rotation: !Rpy {deg: [0, 0, 90]}
 randomization:
+# The table moves in the room (walls 3-4 m away) so that nothing but the table and the box
+# tells where the task is: a learned predictor cannot locate the reference pose by the walls.
+- {model: table, x_m: [-0.2, 0.2], y_m: [-0.4, 0.4], yaw_deg: [-30, 30]}
 # A 0.3 x 0.8 m band near the table's front edge (the top frame's +x faces the
 # robot): the reference pose, 0.55 m in front of the box, stays clear of the table.
 - {model: chip_box, x_m: [-0.05, 0.25], y_m: [-0.4, 0.4], yaw_deg: [-30, 30]}

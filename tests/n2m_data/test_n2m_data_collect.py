@@ -98,7 +98,7 @@ def test_real_pick_trial_records_scene_and_camera(tmp_path):
     assert 1.2 < cam.X_BC[2, 3] < 1.4
     assert 0.0 < cam.robot_mask.mean() < 0.5
     assert (cam.z_near_m, cam.z_far_m) == (0.1, 6.0)
-    assert 0.6 < rollout.p_WTarget[2] < 1.0 and set(meta["scene_offsets"]) == {"chip_box"}
+    assert 0.6 < rollout.p_WTarget[2] < 1.0 and set(meta["scene_offsets"]) == {"table", "chip_box"}
 
 
 def test_trials_cycle_through_the_reference_poses():
