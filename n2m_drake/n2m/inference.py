@@ -23,6 +23,7 @@ Every stage is timed (`InferenceResult.timing_ms`); the `n2m` bench section repo
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -111,6 +112,19 @@ def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
     return np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
 
 
+def _for_inference(model: N2MNet, bf16: bool) -> N2MNet:
+    """An eval-mode copy of `model`; for bf16 autocast, with the Linear layers' weights stored
+    in bf16. Autocast casts them to bf16 on every call anyway (the same values), so the
+    outputs are identical and the ~20 casts per forward (~0.4 ms) are saved; the other
+    layers (LayerNorm, embeddings' fp32 ops) keep fp32 as autocast wants."""
+    model = copy.deepcopy(model).eval()
+    if bf16:
+        for module in model.modules():
+            if isinstance(module, torch.nn.Linear):
+                module.to(torch.bfloat16)
+    return model
+
+
 class N2MInference:
     """Runs a trained N2MNet on clouds (see the module docstring)."""
 
@@ -120,8 +134,8 @@ class N2MInference:
         config: InferenceConfig | None = None,
         footprint: Footprint | None = None,
     ) -> None:
-        self.model = model.eval()
         self.config = config or InferenceConfig()
+        self.model = _for_inference(model, self.config.bf16)
         self.footprint = footprint or Footprint()
         self.levels = model.grouping_levels()
 

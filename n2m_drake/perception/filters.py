@@ -85,29 +85,34 @@ class VoxelGrid:
         """The mean point (position, rounded colour) of each voxel in `voxels` (indices, in that
         order, repeats allowed; None: every voxel)."""
         voxel, xyz_in, rgb_in = self.voxel_of_point, self.cloud.xyz, self.cloud.rgb
+        back = None
         if voxels is None:
             n, counts = self.num_voxels, self.counts
         else:
-            wanted, back = np.unique(np.asarray(voxels, dtype=np.int64), return_inverse=True)
+            wanted = np.asarray(voxels, dtype=np.int64)
             slot = np.full(self.num_voxels, -1, dtype=np.int64)
             slot[wanted] = np.arange(len(wanted))
-            voxel = slot[voxel]
-            inside = voxel >= 0
-            voxel, xyz_in, rgb_in = voxel[inside], xyz_in[inside], rgb_in[inside]
+            if not np.array_equal(slot[wanted], np.arange(len(wanted))):  # repeats
+                wanted, back = np.unique(wanted, return_inverse=True)
+                slot[:] = -1
+                slot[wanted] = np.arange(len(wanted))
             n, counts = len(wanted), self.counts[wanted]
+            # Points of other voxels go to an extra bin n, dropped below.
+            voxel = slot[voxel]
+            voxel[voxel < 0] = n
         # Sums per voxel by bincount over the voxel number of each point (~1.5x faster than a
         # sort + reduceat over gathered float64 copies).
         xyz = np.empty((n, 3))
         rgb = np.empty((n, 3))
         for j in range(3):
-            xyz[:, j] = np.bincount(voxel, weights=xyz_in[:, j], minlength=n)
-            rgb[:, j] = np.bincount(voxel, weights=rgb_in[:, j], minlength=n)
+            xyz[:, j] = np.bincount(voxel, weights=xyz_in[:, j], minlength=n + 1)[:n]
+            rgb[:, j] = np.bincount(voxel, weights=rgb_in[:, j], minlength=n + 1)[:n]
         counts = counts[:, None]
         out = PointCloudXYZRGB(
             (xyz / counts).astype(np.float32),
             np.clip(np.rint(rgb / counts), 0, 255).astype(np.uint8),
         )
-        return out if voxels is None else out.select(back)
+        return out if back is None else out.select(back)
 
 
 _NEIGHBOUR_BLOCK = tuple(itertools.product((-1, 0, 1), repeat=3))

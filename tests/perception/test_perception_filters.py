@@ -65,10 +65,11 @@ def test_voxel_grid_means_of_a_subset_equal_the_full_downsample():
     grid = VoxelGrid(cloud, 0.02)
     full = voxel_downsample(cloud, 0.02)
     assert grid.num_voxels == len(full)
-    some = np.random.default_rng(2).integers(0, grid.num_voxels, 50)  # repeats included
-    subset = grid.means(some)
-    np.testing.assert_allclose(subset.xyz, full.xyz[some], atol=1e-7)
-    np.testing.assert_array_equal(subset.rgb, full.rgb[some])
+    rng = np.random.default_rng(2)
+    for some in (rng.integers(0, grid.num_voxels, 50), rng.permutation(grid.num_voxels)[:50]):
+        subset = grid.means(some)  # with repeats, then without
+        np.testing.assert_allclose(subset.xyz, full.xyz[some], atol=1e-7)
+        np.testing.assert_array_equal(subset.rgb, full.rgb[some])
     with pytest.raises(ValueError, match="empty"):
         VoxelGrid(PointCloudXYZRGB.empty(), 0.02)
 
