@@ -125,9 +125,9 @@ class PoseRandomization:
 class PerceptionConfig:
     """How the station builds the scene cloud S (`Station.capture_stitched_cloud`).
 
-    The filters before the network (voxel, outliers, occupancy grid) are not set here: they
-    must match what the checkpoint was trained with, so N2M inference takes them from the
-    checkpoint (`n2m.inference.InferenceConfig`, `n2m.data.augment.AugmentConfig`).
+    The filters before the network are not set here: N2M inference takes the voxel size and
+    point count from the checkpoint (they must match its training samples) and the outlier
+    and occupancy settings from `n2m.inference.InferenceConfig`.
 
     Attributes:
         num_captures: captures stitched at the navigation pose; the robot turns

@@ -18,7 +18,6 @@ from pathlib import Path
 
 from n2m_drake.paths import REPO_ROOT
 
-ROOT = REPO_ROOT
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
 BENCH_ROWS = [
@@ -165,10 +164,13 @@ def pretraining_table(root: Path) -> list[str]:
         if pretrained:
             init = f"Point-MAE `{pretrained}`"
             if mae:
+                per_epoch = mae.get("items_per_epoch")
+                seen = f"{per_epoch} random of " if per_epoch else "draws from "
+                scenes = f" of {mae['outcome']} rollouts" if mae.get("outcome") else ""
                 init += (
-                    f" ({len(mae['history'])} epochs on {mae['items']} {mae.get('outcome', '')} "
-                    f"views, Chamfer {mae['history'][0]['chamfer']:.2f} → "
-                    f"{mae['history'][-1]['chamfer']:.2f})"
+                    f" ({len(mae['history'])} epochs, {seen}{mae['items']} views{scenes}, "
+                    f"{mae['train_seconds'] / 60:.0f} min, Chamfer "
+                    f"{mae['history'][0]['chamfer']:.2f} → {mae['history'][-1]['chamfer']:.2f})"
                 )
         rows.append(
             f"| {e['task']} | {init} | {train['epochs_done']} "
@@ -206,7 +208,7 @@ def reposition_table(root: Path) -> list[str]:
     return lines or ["_No reposition trials yet._"]
 
 
-def render(root: Path = ROOT) -> str:
+def render(root: Path = REPO_ROOT) -> str:
     lines = ["### Benchmarks", "", *bench_table(_load(root / "artifacts" / "bench.json")), ""]
     lines += ["### Learned policies at their reference pose", "", *policy_table(root), ""]
     lines += ["### Pose sensitivity (success maps)", "", *success_map_lines(root)]
@@ -220,7 +222,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m n2m_drake.experiments.report", description=__doc__
     )
-    parser.add_argument("--readme", type=Path, default=ROOT / "README.md")
+    parser.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
     parser.add_argument("--check", action="store_true", help="fail if the README is out of date")
     args = parser.parse_args(argv)
     text = args.readme.read_text()

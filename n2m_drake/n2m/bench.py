@@ -138,7 +138,6 @@ def bench_n2m_inference(
     filter, forward (grouping + network), sampling, footprint; `checkpoint` (None: an untrained
     default model, same cost), `collision_free_fraction`, `num_points_in_median`.
     """
-
     from n2m_drake.n2m.inference import N2MInference
     from n2m_drake.predictors.bench import pick_scene, task_area_poses
 

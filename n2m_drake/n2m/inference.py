@@ -7,15 +7,15 @@
    frame), reduced to one point per 2 cm voxel (the mean of its points), and `num_points`
    voxels are drawn (seeded; with replacement when fewer remain) — the same voxel size and
    point count as the training samples (`AugmentConfig`); drawn points that are isolated
-   (fewer than 2 others within 8 cm, `perception.filters.grid_inlier_mask`) are replaced by
-   redraws among the rest.
+   (fewer than 2 other drawn voxels in the 3×3×3 block of 8 cm cells around them: all within
+   8 cm per axis count, none beyond 16 cm; `perception.filters.grid_inlier_mask`) are
+   replaced by redraws among the rest.
 2. **forward** — FPS + kNN grouping and the network (bf16 autocast, one sample).
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density; all
    mapped to world.
 4. **footprint** — the first candidate whose base rectangle is free in the 2 cm occupancy
-   grid of the observation cloud (points 5 cm – 2 m above the floor; 2 cm voxel means
-   fall in the same cells as their points) is returned. When none is
+   grid of the observation cloud (its points 5 cm – 2 m above the floor) is returned. When none is
    free the result says so (`collision_free=False`, pose = the best mode mean).
 
 Every stage is timed (`InferenceResult.timing_ms`); the `n2m` bench section reports them.
@@ -159,11 +159,20 @@ class N2MInference:
         rng = np.random.default_rng(c.seed)
         if c.voxel_m:
             voxels = VoxelGrid(cloud_W, c.voxel_m)
-            drawn = voxels.means(_draw(rng, voxels.num_voxels, c.num_points))
+            pick = _draw(rng, voxels.num_voxels, c.num_points)
+            drawn, distinct = voxels.means(pick), voxels.num_voxels
         else:
-            drawn = cloud_W.select(_draw(rng, len(cloud_W), c.num_points))
+            pick = _draw(rng, len(cloud_W), c.num_points)
+            drawn, distinct = cloud_W.select(pick), len(cloud_W)
         if c.outlier_min_neighbors > 0:
-            inlier = grid_inlier_mask(drawn.xyz, c.outlier_cell_m, c.outlier_min_neighbors)
+            # With fewer points than num_points the draw repeats (its first `distinct` are all
+            # of them, once): judge each point once, so copies do not count as neighbours.
+            first = min(distinct, c.num_points)
+            inlier = grid_inlier_mask(drawn.xyz[:first], c.outlier_cell_m, c.outlier_min_neighbors)
+            if first < c.num_points:
+                by_point = np.zeros(distinct, dtype=bool)
+                by_point[pick[:first]] = inlier
+                inlier = by_point[pick]
             if inlier.any() and not inlier.all():
                 rows = np.flatnonzero(inlier)
                 refill = rows[_draw(rng, len(rows), c.num_points - len(rows))]

@@ -184,7 +184,7 @@ def pretrain(
     num_workers: int = 1,
     seed: int = 0,
     progress: bool = True,
-    outcome: str = "any",
+    outcome: str = "failure",
 ) -> dict[str, Any]:
     """Pretrain on the rollouts of the `data` directories whose outcome is `outcome`
     (`N2MDataset`: "success", "failure" or "any"); an epoch is `max_items_per_epoch` random
@@ -298,9 +298,9 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument(
         "--outcome",
         choices=OUTCOMES,
-        default="any",
-        help="which rollouts' scenes to learn from (failures are unlabelled scenes for free; "
-        "use 'failure' to keep the supervised rollouts' scenes out of pretraining)",
+        default="failure",
+        help="which rollouts' scenes to learn from: failures are unlabelled scenes for free, "
+        "and keep the supervised rollouts' (held-out ones included) out of pretraining",
     )
     parser.add_argument("--items_per_epoch", type=int, help="random items per epoch (default: all)")
     parser.add_argument("--seed", type=int, default=0)

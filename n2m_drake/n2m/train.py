@@ -69,6 +69,7 @@ CHECKPOINT_BEST = "checkpoint_best.pt"
 # item end to end on 2 cores (render + augment + grouping in the worker, bf16 step in the main
 # process); the budget shortens the plan when the data set is larger or the machine is shared.
 DEFAULT_EPOCHS = 30
+VAL_SUBSET_STREAM = 31  # seeds the validation subset, with the split seed
 ROTATION_NOTE = """The CLI's sample transform defaults to ±30° / 0.3 m instead of the paper's
 ±180° / 1 m: inference always runs in the robot's own frame (the transform is the identity
 there), the viewpoint augmentation already varies the view by ±60° / ±2 m, and at our budget
@@ -185,7 +186,7 @@ def validate(model: N2MNet, loader, bf16: bool = True) -> dict[str, float]:
     nll, pos, yaw = [], [], []
     for collated in loader:
         batch = to_batch(collated)
-        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
             params = model(batch.points, batch.groups)
         nll.append(params.nll(batch.poses).numpy())
         p, y = mode_errors(params, batch.poses)
@@ -293,21 +294,20 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
             load_pretrained_encoder(model, config.pretrained)
         if config.init_from_labels and len(train_ds.rollouts) >= config.model.head.num_components:
             model.head.initialize_from_poses(_sample_labels(train_ds, seed=config.seed))
-    # The validation samples are fixed (epoch 0's draws): render and group them once.
+    # The validation samples are fixed (epoch 0's draws; the subset depends on the split
+    # only): render and group them once, counted in the time budget.
+    t_val = time.perf_counter()
     val_ds.set_epoch(0)
-    val_items: Dataset = val_ds
-    if config.max_val_items is not None and len(val_ds) > config.max_val_items:
-        keep = np.random.default_rng(config.seed).choice(len(val_ds), config.max_val_items, False)
-        val_items = Subset(val_ds, sorted(int(i) for i in keep))
-    val_batches = list(
-        make_dataloader(
-            val_items,  # type: ignore[arg-type]
-            batch_size=config.batch_size,
-            shuffle=False,
-            num_workers=config.num_workers,
-            collate_fn=collate_fn,
-        )
+    loader = make_dataloader(
+        validation_items(val_ds, config.max_val_items, config.split_seed),  # type: ignore[arg-type]
+        batch_size=config.batch_size,
+        shuffle=False,
+        num_workers=config.num_workers,
+        collate_fn=collate_fn,
     )
+    # Cloned: a worker's tensors live in shared memory, a few file handles per batch.
+    val_batches = [_owned(c) for c in loader]
+    train_seconds += time.perf_counter() - t_val
     budget_s = config.max_minutes * 60.0 if config.max_minutes else None
     print(
         f"n2m.train: {len(train_ds.rollouts)} train / {len(val_ds.rollouts)} val rollouts, "
@@ -386,6 +386,21 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
             print("n2m.train: time budget spent, stopping", flush=True)
             break
     return _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds)
+
+
+def validation_items(val_ds: N2MDataset, max_items: int | None, split_seed: int) -> Dataset:
+    """`val_ds`, or a seeded subset of `max_items` of its items (in index order) that depends
+    only on the split seed: runs that differ in their seed validate on the same items."""
+    if max_items is None or len(val_ds) <= max_items:
+        return val_ds
+    rng = np.random.default_rng([split_seed, VAL_SUBSET_STREAM])
+    keep = rng.choice(len(val_ds), max_items, replace=False)
+    return Subset(val_ds, sorted(int(i) for i in keep))
+
+
+def _owned(collated: dict[str, Any]) -> dict[str, Any]:
+    """A collated batch whose tensors live in this process's own memory."""
+    return {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in collated.items()}
 
 
 def _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds) -> dict:

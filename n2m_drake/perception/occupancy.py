@@ -237,9 +237,10 @@ def _span_offsets(
     row_stride: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(num_bins, max_rows) flat prefix-sum offsets [lo, hi) of `footprint_spans` runs in a
-    padded grid whose rows are `row_stride` apart; cached because a local grid of the same
-    width (N2M inference checks a few candidates per call) reuses them. Empty padding runs
-    have lo == hi, so they add 0. Read-only."""
+    padded grid whose rows are `row_stride` apart; cached because N2M inference builds a small
+    grid per call around its candidates, and grids of the same width (the same spread of
+    candidates, e.g. one mode mean) reuse them. Empty padding runs have lo == hi, so they add
+    0. Read-only."""
     spans = footprint_spans(footprint, resolution_m, num_yaw_bins, yaw_margin_m)
     num_rows = max(len(s) for s in spans)
     off_lo = np.zeros((len(spans), num_rows), dtype=np.int64)

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from n2m_drake.paths import OUTPUTS_DIR
+from n2m_drake.paths import ARTIFACTS_DIR, OUTPUTS_DIR
 from n2m_drake.predictors.reach_targets import reach_targets
 
 DEMOS = OUTPUTS_DIR / "demos" / "pick"
-N2M_CHECKPOINT = Path(__file__).resolve().parents[2] / "artifacts" / "checkpoints" / "pick.pt"
+N2M_CHECKPOINT = ARTIFACTS_DIR / "checkpoints" / "pick.pt"
 SCENE_SEEDS = (0, 1)
 POSES_PER_SCENE = 2
 

@@ -1,9 +1,11 @@
 """Pick: lift the chip box ≥ 10 cm above the table top and hold it there for 1 s.
 
-Scene (``diagrams/pick.yaml``): a table whose front faces the robot, the chip
-box standing on it, randomized over a 0.3 × 0.8 m band of the top near the
-front edge (the reference pose stands 0.55 m in front of the box, so the band
-keeps that pose clear of the table) with ±30° yaw.
+Scene (``diagrams/pick.yaml``): a table whose front faces the robot, placed in
+the room within ±0.2 × ±0.4 m and ±30° (so only the table and the box locate the
+task, not the walls), and the chip box standing on it, randomized over a
+0.3 × 0.8 m band of the top near the front edge (the reference pose stands
+0.55 m in front of the box, so the band keeps that pose clear of the table)
+with ±30° yaw.
 """
 
 from __future__ import annotations

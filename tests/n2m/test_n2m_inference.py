@@ -124,3 +124,30 @@ def test_leaf_system_outputs_the_plain_predictors_pose(tmp_path, scene):
     np.testing.assert_allclose(pose, plain.X_WB, atol=1e-9)
     prediction = system.GetOutputPort("prediction").Eval(sub)
     assert prediction.collision_free and "timing_ms" in prediction.diagnostics
+
+
+def test_inference_copy_gives_the_models_outputs_and_leaves_it_alone(scene):
+    from n2m_drake.n2m.inference import _for_inference
+
+    model = model_aiming_at([0.4, -0.1, 0.2])
+    fast = _for_inference(model, bf16=True)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    cloud, *_ = scene
+    points = N2MInference(model, InferenceConfig(num_points=2048)).preprocess(cloud, X_WB)
+    groups = model.group([points])
+    x = torch.from_numpy(points)[None]
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
+        a, b = model.eval()(x, groups), fast(x, groups)
+    torch.testing.assert_close(a.means, b.means, rtol=0, atol=0)
+    torch.testing.assert_close(a.S, b.S, rtol=0, atol=0)
+
+
+def test_an_isolated_point_stays_an_outlier_when_the_draw_repeats():
+    # 2 cm voxels of a 10 cm blob (~125) and one point 1 m away: 2048 draws repeat each voxel
+    # ~16 times, and the copies of the lone voxel must not count as its neighbours.
+    rng = np.random.default_rng(0)
+    xyz = np.concatenate([rng.uniform(0.0, 0.1, (3000, 3)), [[1.0, 1.0, 0.5]]])
+    cloud = PointCloudXYZRGB(xyz + [2.0, 0.0, 0.3], np.full((len(xyz), 3), 128, np.uint8))
+    inference = N2MInference(model_aiming_at([0.0, 0.0, 0.0]), InferenceConfig(num_points=2048))
+    points = inference.preprocess(cloud, np.zeros(3))
+    assert len(points) == 2048 and np.abs(points[:, :3] - [2.05, 0.05, 0.35]).max() < 0.1

@@ -95,17 +95,25 @@ def test_training_lowers_the_validation_nll(tmp_path, rollout_factory):
     assert nll[-1] < nll[0] - 1.0
 
 
-def test_validation_subset_is_capped_and_fixed(tmp_path, rollout_factory):
-    rollout_factory(tmp_path / "data", 5)
-    runs = []
-    for name, cap in (("a", 2), ("b", 2), ("all", None)):
-        run = tmp_path / "o" / "d" / name
-        run.mkdir(parents=True)
-        config = small_config(tmp_path / "data", epochs=2, max_val_items=cap)
-        runs.append(train_module.train(config, run, progress=False)["history"])
-    a, b, every = runs
-    assert [h["val_items"] for h in a] == [2, 2] and every[0]["val_items"] > 2
-    assert [h["val_nll"] for h in a] == [h["val_nll"] for h in b]
+def test_validation_subset_is_capped_and_depends_on_the_split_only(tmp_path, rollout_factory):
+    from n2m_drake.n2m.data.dataset import N2MDataset
+
+    rollout_factory(tmp_path / "data", 3)
+    val = N2MDataset(tmp_path / "data", split="all", config=small_config("").augment)
+    assert train_module.validation_items(val, None, 0) is val
+    assert train_module.validation_items(val, len(val), 0) is val
+    a = train_module.validation_items(val, 3, split_seed=0)
+    assert len(a) == 3 and list(a.indices) == sorted(a.indices)
+    assert list(train_module.validation_items(val, 3, split_seed=0).indices) == list(a.indices)
+    others = [list(train_module.validation_items(val, 3, s).indices) for s in range(1, 6)]
+    assert any(o != list(a.indices) for o in others)
+    # In a run, the capped set is what is validated.
+    run = tmp_path / "o" / "d" / "r"
+    run.mkdir(parents=True)
+    history = train_module.train(
+        small_config(tmp_path / "data", epochs=1, max_val_items=1), run, progress=False
+    )["history"]
+    assert history[0]["val_items"] == 1
 
 
 def test_chamfer_distance():
@@ -122,7 +130,8 @@ def test_chamfer_distance():
 def test_pretraining_lowers_reconstruction_and_feeds_training(
     tmp_path, rollout_factory, monkeypatch
 ):
-    rollout_factory(tmp_path / "data", 3)
+    # Pretraining learns from the failed rollouts' scenes (the default), training from the rest.
+    rollout_factory(tmp_path / "data", 6, fail_every=2)
     encoder = encoder_config("point_bert", num_groups=16, group_size=16, dim=32, depth=1,
                              num_heads=2, tokenizer_dims=(16, 32, 32))  # fmt: skip
     run = tmp_path / "pre"

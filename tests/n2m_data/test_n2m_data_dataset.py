@@ -151,3 +151,21 @@ def test_dataloader_workers_follow_the_epoch(tmp_path, rollout_factory):
         loader = make_dataloader(dataset, batch_size=2, shuffle=False, num_workers=1)
         batch = next(iter(loader))
         assert torch.equal(batch["cloud"][1], dataset[1]["cloud"])
+
+
+def test_one_thread_beside_workers_restores_the_thread_count():
+    from n2m_drake.n2m.data.dataset import one_thread_beside_workers
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with one_thread_beside_workers(2):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with one_thread_beside_workers(0):
+            assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError), one_thread_beside_workers(1):
+            raise RuntimeError("a failed epoch")
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
