@@ -125,7 +125,7 @@ DEFAULT_CHECKPOINT = "artifacts/checkpoints/pick.pt"
 
 def bench_n2m_inference(
     checkpoint: str | None = DEFAULT_CHECKPOINT,
-    repeats: int = 50,
+    repeats: int = 200,
     num_threads: int = 1,
     seeds: tuple[int, ...] = (0, 1),
     poses_per_scene: int = 2,
@@ -134,7 +134,9 @@ def bench_n2m_inference(
 
     The clouds are single head-camera captures (what the station's predictor port carries)
     at task-area poses of seeded pick scenes; each of `repeats` predictions cycles through
-    them. Keys: `inference_ms_median` / `_p90` (total) and `<stage>_ms_median` for the stages
+    them. Keys: `inference_ms_median` / `_p90` (total, wall clock), `inference_cpu_ms_median`
+    (process CPU time of the same calls, steadier on a shared machine), and
+    `<stage>_ms_median` for the stages
     filter, forward (grouping + network), sampling, footprint; `checkpoint` (None: an untrained
     default model, same cost), `collision_free_fraction`, `num_points_in_median`.
     """
@@ -156,10 +158,15 @@ def bench_n2m_inference(
                 station.set_base_pose(context, nav)
                 observations.append((station.capture_cloud(context), np.asarray(nav)))
         inference.predict(*observations[0])  # warm-up
-        results = [inference.predict(*observations[i % len(observations)]) for i in range(repeats)]
+        results, cpu_ms = [], []
+        for i in range(repeats):
+            c0 = time.process_time()
+            results.append(inference.predict(*observations[i % len(observations)]))
+            cpu_ms.append((time.process_time() - c0) * 1e3)
         out = {
             "inference_ms_median": statistics.median(r.timing_ms["total"] for r in results),
             "inference_ms_p90": _p90([r.timing_ms["total"] for r in results]),
+            "inference_cpu_ms_median": statistics.median(cpu_ms),
         }
         for stage in ("filter", "forward", "sampling", "footprint"):
             out[f"{stage}_ms_median"] = statistics.median(r.timing_ms[stage] for r in results)

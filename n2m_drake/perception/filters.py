@@ -64,8 +64,10 @@ class VoxelGrid:
     """The occupied voxels of a (non-empty) cloud, numbered 0 … `num_voxels` − 1 in key order
     (the order `voxel_downsample` emits them), and their mean points on demand.
 
-    `means(voxels)` averages only the voxels asked for: N2M inference draws 8192 of the ~40k
-    voxels of a head-camera view and needs no others (its 15 ms budget).
+    The points are sorted by voxel key once (`order`; voxel v holds the points
+    ``order[starts[v]:starts[v] + counts[v]]``). `means(voxels)` averages only the voxels asked
+    for: N2M inference draws 8192 of the ~40k voxels of a head-camera view and needs no
+    others (its 15 ms budget).
     """
 
     def __init__(self, cloud: PointCloudXYZRGB, voxel_size_m: float) -> None:
@@ -73,9 +75,15 @@ class VoxelGrid:
         if len(cloud) == 0:
             raise ValueError("VoxelGrid: the cloud is empty")
         self.cloud = cloud
-        _, self.voxel_of_point, self.counts = np.unique(
-            voxel_keys(cloud.xyz, voxel_size_m), return_inverse=True, return_counts=True
-        )
+        keys = voxel_keys(cloud.xyz, voxel_size_m)
+        self.order = np.argsort(keys)
+        sorted_keys = keys[self.order]
+        first = np.empty(len(keys), dtype=bool)
+        first[0] = True
+        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+        self.starts = np.flatnonzero(first)
+        self.counts = np.diff(np.append(self.starts, len(keys)))
+        self._first = first
 
     @property
     def num_voxels(self) -> int:
@@ -84,35 +92,41 @@ class VoxelGrid:
     def means(self, voxels: np.ndarray | None = None) -> PointCloudXYZRGB:
         """The mean point (position, rounded colour) of each voxel in `voxels` (indices, in that
         order, repeats allowed; None: every voxel)."""
-        voxel, xyz_in, rgb_in = self.voxel_of_point, self.cloud.xyz, self.cloud.rgb
-        back = None
         if voxels is None:
-            n, counts = self.num_voxels, self.counts
-        else:
-            wanted = np.asarray(voxels, dtype=np.int64)
-            slot = np.full(self.num_voxels, -1, dtype=np.int64)
-            slot[wanted] = np.arange(len(wanted))
-            if not np.array_equal(slot[wanted], np.arange(len(wanted))):  # repeats
-                wanted, back = np.unique(wanted, return_inverse=True)
-                slot[:] = -1
-                slot[wanted] = np.arange(len(wanted))
-            n, counts = len(wanted), self.counts[wanted]
-            # Points of other voxels go to an extra bin n, dropped below.
-            voxel = slot[voxel]
-            voxel[voxel < 0] = n
-        # Sums per voxel by bincount over the voxel number of each point (~1.5x faster than a
-        # sort + reduceat over gathered float64 copies).
+            return self._all_means()
+        voxels = np.asarray(voxels, dtype=np.int64).reshape(-1)
+        if len(voxels) == 0:
+            return PointCloudXYZRGB.empty()
+        # The sorted positions of the asked voxels' points, one run per voxel, concatenated.
+        counts = self.counts[voxels]
+        run_starts = np.cumsum(counts) - counts
+        positions = np.repeat(self.starts[voxels] - run_starts, counts)
+        positions += np.arange(len(positions))
+        points = self.order[positions]
+        xyz = np.add.reduceat(self.cloud.xyz[points].astype(np.float64), run_starts, axis=0)
+        rgb = np.add.reduceat(self.cloud.rgb[points].astype(np.int64), run_starts, axis=0)
+        return _mean_cloud(xyz, rgb, counts)
+
+    def _all_means(self) -> PointCloudXYZRGB:
+        # Every voxel: sums by bincount over each point's voxel number (~1.5x faster than
+        # reduceat over the sorted, gathered float64 copies).
+        voxel = np.empty(len(self.order), dtype=np.int64)
+        voxel[self.order] = np.cumsum(self._first) - 1
+        n = self.num_voxels
         xyz = np.empty((n, 3))
         rgb = np.empty((n, 3))
         for j in range(3):
-            xyz[:, j] = np.bincount(voxel, weights=xyz_in[:, j], minlength=n + 1)[:n]
-            rgb[:, j] = np.bincount(voxel, weights=rgb_in[:, j], minlength=n + 1)[:n]
-        counts = counts[:, None]
-        out = PointCloudXYZRGB(
-            (xyz / counts).astype(np.float32),
-            np.clip(np.rint(rgb / counts), 0, 255).astype(np.uint8),
-        )
-        return out if back is None else out.select(back)
+            xyz[:, j] = np.bincount(voxel, weights=self.cloud.xyz[:, j], minlength=n)
+            rgb[:, j] = np.bincount(voxel, weights=self.cloud.rgb[:, j], minlength=n)
+        return _mean_cloud(xyz, rgb, self.counts)
+
+
+def _mean_cloud(xyz_sums: np.ndarray, rgb_sums: np.ndarray, counts: np.ndarray):
+    counts = counts[:, None]
+    return PointCloudXYZRGB(
+        (xyz_sums / counts).astype(np.float32),
+        np.clip(np.rint(rgb_sums / counts), 0, 255).astype(np.uint8),
+    )
 
 
 _NEIGHBOUR_BLOCK = tuple(itertools.product((-1, 0, 1), repeat=3))
