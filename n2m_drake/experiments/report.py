@@ -173,7 +173,7 @@ def pretraining_table(root: Path) -> list[str]:
                     f"{mae['history'][0]['chamfer']:.2f} → {mae['history'][-1]['chamfer']:.2f})"
                 )
         rows.append(
-            f"| {e['task']} | {init} | {train['epochs_done']} "
+            f"| {e['task']} | `{e['data']}` | {init} | {train['epochs_done']} "
             f"({train['train_seconds'] / 60:.1f} min) | {e['nll_mean']:.2f} | "
             f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
             f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
@@ -185,9 +185,9 @@ def pretraining_table(root: Path) -> list[str]:
     return [
         "Held-out rollouts as above; the same data, split, seed and number of epochs for both.",
         "",
-        "| task | encoder initialisation | epochs (time) | held-out NLL | N2M pose → nearest "
-        "success | N2M pose → its own label |",
-        "|---|---|---|---|---|---|",
+        "| task | rollouts | encoder initialisation | epochs (time) | held-out NLL | N2M pose → "
+        "nearest success | N2M pose → its own label |",
+        "|---|---|---|---|---|---|---|",
         *rows,
         "",
         *commands,
