@@ -116,6 +116,7 @@ def n2m_table(root: Path) -> list[str]:
             f"{e['nll_mean']:.2f} | "
             f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
             f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+            f"{e['n2m_dist_label_m_median']:.3f} m ({e['reference_dist_label_m_median']:.3f} m) | "
             f"{e['view_dist_nearest_success_m_median']:.3f} m, "
             f"{e['view_yaw_to_nearest_success_deg_median']:.1f}° | "
             f"{e['reference_dist_nearest_success_m_median']:.3f} m | "
@@ -127,12 +128,16 @@ def n2m_table(root: Path) -> list[str]:
     return [
         "Held-out rollouts (validation split, never trained on), 10 augmentation viewpoints each,",
         "through the full inference pipeline. Distances are to the nearest successful start pose",
-        "of the task's rollouts, in the task frame (median over predictions).",
+        "of the task's rollouts, in the task frame, or to the held-out rollout's own successful",
+        "start pose (median over predictions). With many successes spread over the policy's",
+        "basin the nearest one is close to almost any pose inside it; the own-label distance,",
+        "next to the reference pose's, shows how precisely N2M places the base.",
         "",
         "| task | rollouts train / held out | epochs (time) | held-out NLL | N2M pose → "
-        "nearest success | no repositioning → nearest success | reference pose → nearest "
-        "success | collision-free |",
-        "|---|---|---|---|---|---|---|---|",
+        "nearest success | N2M pose → its own label (reference pose → label) | "
+        "no repositioning → nearest success | reference pose → nearest success | "
+        "collision-free |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         *commands,
