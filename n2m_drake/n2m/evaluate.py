@@ -17,7 +17,8 @@ what the station's predictor does with a head-camera view. Reported per task:
   with different object placements are comparable;
 - ``dist_label_m``: to the rollout's own successful pose;
 - the same distances for two references: the viewpoint itself (no repositioning) and the task's
-  reference pose (the demonstrations' pose);
+  reference pose (the demonstrations' pose; with several, the one nearest the rollout's own
+  successful start);
 - ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight)
   and, for K ≥ 2, the distance between the two heaviest modes.
 """
@@ -96,8 +97,11 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
             result = inference.predict(dataset.view_cloud(r, int(k)), view)
             chosen_T = in_task_frame(rollout, result.X_WB[None])
             view_T = in_task_frame(rollout, view[None])
-            ref_T = in_task_frame(rollout, reference_W[:1])
             label_T = in_task_frame(rollout, rollout.X_WB[None])
+            # With several reference poses (close_drawer), the one of the label's mode.
+            refs_T = in_task_frame(rollout, reference_W)
+            nearest_ref = int(np.argmin(np.linalg.norm(refs_T[:, :2] - label_T[:, :2], axis=1)))
+            ref_T = refs_T[nearest_ref : nearest_ref + 1]
             row = {"rollout": rollout.index, "view": int(k)}
             row["nll"] = float(result.nll_W(rollout.X_WB[None], view)[0])
             for name, pose_T in (("n2m", chosen_T), ("view", view_T), ("reference", ref_T)):
