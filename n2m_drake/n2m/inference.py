@@ -185,19 +185,12 @@ class N2MInference:
     def _free(self, cloud_W: PointCloudXYZRGB, poses_W: np.ndarray) -> np.ndarray:
         """Footprint-free flags of `poses_W` in the occupancy grid of `cloud_W`, built only
         over the cells those footprints can touch (the checks are exact: cells outside it
-        cannot matter) from the points in that area and height band."""
+        cannot matter)."""
         c = self.config
         reach = self.footprint.max_radius_m(inflated=True) + 2 * c.occupancy_resolution_m
         lo, hi = poses_W[:, :2].min(axis=0) - reach, poses_W[:, :2].max(axis=0) + reach
-        # A superset of the grid's points (one cell of margin; `from_cloud` keeps exactly the
-        # ones in its cells), selected in float32 before the float64 copy it makes.
-        x0, y0 = lo - c.occupancy_resolution_m
-        x1, y1 = hi + c.occupancy_resolution_m
-        x, y, z = cloud_W.xyz.T
-        near = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
-        near &= (z >= c.occupancy_min_height_m) & (z <= c.occupancy_max_height_m)
         grid = OccupancyGrid.from_cloud(
-            cloud_W.xyz[near],
+            cloud_W,
             bounds=(lo, hi),
             resolution_m=c.occupancy_resolution_m,
             min_height_m=c.occupancy_min_height_m,

@@ -190,17 +190,6 @@ def pretrain(
     (`N2MDataset`: "success", "failure" or "any"); an epoch is `max_items_per_epoch` random
     items (None: all of them); writes
     ``run_dir/encoder.pt`` (after every epoch) and ``metrics.json``; returns the metrics."""
-    with one_thread_beside_workers(num_workers):
-        return _pretrain(
-            data, run_dir, encoder_cfg, mae, optim, augment, epochs, batch_size, max_minutes,
-            max_items_per_epoch, num_workers, seed, progress, outcome,
-        )  # fmt: skip
-
-
-def _pretrain(
-    data, run_dir, encoder_cfg, mae, optim, augment, epochs, batch_size, max_minutes,
-    max_items_per_epoch, num_workers, seed, progress, outcome,
-) -> dict[str, Any]:  # fmt: skip
     from tqdm import tqdm
 
     from n2m_drake.n2m.train import collate
@@ -226,60 +215,61 @@ def _pretrain(
     history, step, spent = [], 0, 0.0
     planned = epochs
     budget_s = max_minutes * 60 if max_minutes else None
-    for epoch in range(epochs):
-        if epoch >= planned:
-            break
-        t0 = time.perf_counter()
-        for ds in datasets:
-            ds.set_epoch(epoch)
-        loader = make_dataloader(
-            dataset,  # type: ignore[arg-type]
-            batch_size=batch_size,
-            shuffle=True,
-            num_workers=num_workers,
-            seed=seed * 1_000_003 + epoch,
-            drop_last=len(dataset) >= batch_size,
-            collate_fn=functools.partial(collate, levels=levels),
-        )
-        losses = []
-        batches = loader if not progress else tqdm(loader, total=steps_per_epoch, leave=False)
-        for i, collated in enumerate(batches):
-            if i >= steps_per_epoch:
+    with one_thread_beside_workers(num_workers):
+        for epoch in range(epochs):
+            if epoch >= planned:
                 break
-            factor = lr_factor(step, step / (planned * steps_per_epoch), optim)
-            for group in optimizer.param_groups:
-                group["lr"] = optim.lr * factor
-            groups = collated["groups"].to_torch()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=optim.bf16_autocast):
-                loss = model(collated["points"], groups, generator)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), optim.grad_clip_norm or math.inf)
-            if torch.isfinite(loss):
-                optimizer.step()
-            losses.append(float(loss.detach()))
-            step += 1
-        epoch_s = time.perf_counter() - t0
-        spent += epoch_s
-        history.append({"epoch": epoch, "chamfer": float(np.mean(losses)), "epoch_s": epoch_s})
-        if epoch == 0 and budget_s is not None:
-            planned = min(planned, max(1, int(budget_s // max(epoch_s, 1e-6))))
-        metrics = {
-            "history": history,
-            "planned_epochs": planned,
-            "train_seconds": spent,
-            "items": len(dataset),
-            "items_per_epoch": items,
-            "rollouts": sum(len(ds.rollouts) for ds in datasets),
-            "data": list(data),
-            "outcome": outcome,
-            "mae": dataclasses.asdict(mae),
-        }
-        save_pretrained(run_dir / ENCODER_FILE, model.encoder, {"epoch": epoch})
-        write_json(run_dir / "metrics.json", metrics)
-        print(f"pretrain epoch {epoch}: chamfer {history[-1]['chamfer']:.4f} ({epoch_s:.0f} s)")
-        if budget_s is not None and spent >= budget_s:
-            break
+            t0 = time.perf_counter()
+            for ds in datasets:
+                ds.set_epoch(epoch)
+            loader = make_dataloader(
+                dataset,  # type: ignore[arg-type]
+                batch_size=batch_size,
+                shuffle=True,
+                num_workers=num_workers,
+                seed=seed * 1_000_003 + epoch,
+                drop_last=len(dataset) >= batch_size,
+                collate_fn=functools.partial(collate, levels=levels),
+            )
+            losses = []
+            batches = loader if not progress else tqdm(loader, total=steps_per_epoch, leave=False)
+            for i, collated in enumerate(batches):
+                if i >= steps_per_epoch:
+                    break
+                factor = lr_factor(step, step / (planned * steps_per_epoch), optim)
+                for group in optimizer.param_groups:
+                    group["lr"] = optim.lr * factor
+                groups = collated["groups"].to_torch()
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=optim.bf16_autocast):
+                    loss = model(collated["points"], groups, generator)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), optim.grad_clip_norm or math.inf)
+                if torch.isfinite(loss):
+                    optimizer.step()
+                losses.append(float(loss.detach()))
+                step += 1
+            epoch_s = time.perf_counter() - t0
+            spent += epoch_s
+            history.append({"epoch": epoch, "chamfer": float(np.mean(losses)), "epoch_s": epoch_s})
+            if epoch == 0 and budget_s is not None:
+                planned = min(planned, max(1, int(budget_s // max(epoch_s, 1e-6))))
+            metrics = {
+                "history": history,
+                "planned_epochs": planned,
+                "train_seconds": spent,
+                "items": len(dataset),
+                "items_per_epoch": items,
+                "rollouts": sum(len(ds.rollouts) for ds in datasets),
+                "data": list(data),
+                "outcome": outcome,
+                "mae": dataclasses.asdict(mae),
+            }
+            save_pretrained(run_dir / ENCODER_FILE, model.encoder, {"epoch": epoch})
+            write_json(run_dir / "metrics.json", metrics)
+            print(f"pretrain epoch {epoch}: chamfer {history[-1]['chamfer']:.4f} ({epoch_s:.0f} s)")
+            if budget_s is not None and spent >= budget_s:
+                break
     return metrics
 
 

@@ -21,9 +21,13 @@ import numpy as np
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 
 
-def _xyz_of(cloud_or_xyz: PointCloudXYZRGB | np.ndarray) -> np.ndarray:
+def _raw_xyz(cloud_or_xyz: PointCloudXYZRGB | np.ndarray) -> np.ndarray:
     xyz = cloud_or_xyz.xyz if isinstance(cloud_or_xyz, PointCloudXYZRGB) else cloud_or_xyz
-    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    return np.asarray(xyz).reshape(-1, 3)
+
+
+def _xyz_of(cloud_or_xyz: PointCloudXYZRGB | np.ndarray) -> np.ndarray:
+    xyz = np.asarray(_raw_xyz(cloud_or_xyz), dtype=np.float64)
     return xyz[np.isfinite(xyz).all(axis=1)]
 
 
@@ -68,8 +72,8 @@ class OccupancyGrid:
             raise ValueError(f"resolution_m must be > 0, got {resolution_m}")
         if not min_height_m <= max_height_m:
             raise ValueError(f"min_height_m {min_height_m} > max_height_m {max_height_m}")
-        xyz = _xyz_of(cloud_or_xyz)
         if bounds is None:
+            xyz = _xyz_of(cloud_or_xyz)
             lo = xyz[:, :2].min(axis=0) if len(xyz) else np.zeros(2)
             hi = xyz[:, :2].max(axis=0) if len(xyz) else np.zeros(2)
             lo, hi = lo - padding_m, hi + padding_m
@@ -77,6 +81,15 @@ class OccupancyGrid:
             lo, hi = (np.asarray(b, dtype=np.float64).reshape(2) for b in bounds)
             if np.any(lo > hi):
                 raise ValueError(f"bounds: lower {lo} exceeds upper {hi}")
+            # Only points in the height band and within a cell of the bounds can mark a cell:
+            # select them in the input's dtype before the float64 copy (N2M inference maps a
+            # small area around its candidates out of a ~50k-point view). NaNs fail the tests.
+            raw = _raw_xyz(cloud_or_xyz)
+            x, y, z = raw[:, 0], raw[:, 1], raw[:, 2]
+            (x0, y0), (x1, y1) = lo - resolution_m, hi + resolution_m
+            near = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+            near &= (z >= min_height_m) & (z <= max_height_m)
+            xyz = _xyz_of(raw[near])
         origin_cell = np.floor(lo / resolution_m).astype(np.int64)
         shape = np.floor(hi / resolution_m).astype(np.int64) - origin_cell + 1
         occupied = np.zeros(tuple(shape), dtype=bool)

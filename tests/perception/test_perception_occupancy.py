@@ -186,3 +186,17 @@ def test_footprint_checker_covers_every_touched_cell(num_yaw_bins):
     free = checker.are_free(poses)
     assert 0.2 < touches.mean() < 0.8
     assert not np.any(free & touches)
+
+
+def test_bounded_grid_is_the_same_area_of_the_unbounded_one():
+    # float32 points (a head-camera cloud's dtype) on and near cell borders, NaNs included.
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform([-2, -2, -0.2], [2, 2, 2.4], (20_000, 3)).astype(np.float32)
+    xyz[:500, :2] = np.round(xyz[:500, :2] / 0.02) * 0.02
+    xyz[500:510] = np.nan
+    full = OccupancyGrid.from_cloud(xyz, bounds=((-2.5, -2.5), (2.5, 2.5)))
+    for lo, hi in (((-0.31, -0.7), (0.55, 0.23)), ((-1.0, 0.02), (-0.02, 1.0))):
+        part = OccupancyGrid.from_cloud(xyz, bounds=(lo, hi))
+        i, j = part.origin_cell - full.origin_cell
+        nx, ny = part.shape
+        np.testing.assert_array_equal(part.occupied, full.occupied[i : i + nx, j : j + ny])
