@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cpu import cpu_info
 from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.runs import write_json
 
@@ -129,7 +130,7 @@ SECTIONS: dict[str, Callable[[], dict]] = {
 
 def machine_info() -> dict:
     return {
-        "cpu_count": os.cpu_count(),
+        **cpu_info(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "ld_preload": os.environ.get("LD_PRELOAD", ""),

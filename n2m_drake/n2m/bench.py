@@ -1,9 +1,12 @@
 """Micro-benchmark of the default N2M network (encoder + GMM head) on the CPU.
 
 `bench_n2m_forward()` measures, for the default `ModelConfig()` on an 8192-point cloud:
-- batch-1 inference latency (median / p90 ms) under bf16 autocast and in fp32, and
+- batch-1 inference latency (median / p90 ms) at the precision this CPU runs natively
+  (`n2m_drake.cpu.precision`: bf16 autocast where AVX512-BF16/AMX exist, else fp32), the
+  other precision beside it, and
   the grouping (FPS + kNN) time per cloud, which inference pays unless cached;
-- training throughput (samples/s) at batch 32: bf16 forward, fp32 loss, backward, AdamW.
+- training throughput (samples/s) at batch 32 at that precision: forward, fp32 loss,
+  backward, AdamW.
 Numbers on a shared machine are noisy (design §10: ±30 %); compare within one run.
 """
 
@@ -16,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from n2m_drake.cpu import native_bf16, precision
 from n2m_drake.n2m.fitting import Batch, TrainConfig, fit
 from n2m_drake.n2m.grouping import group_batch
 from n2m_drake.n2m.losses import LossConfig
@@ -53,10 +57,12 @@ def bench_n2m_forward(
 ) -> dict:
     """Latency and throughput of `config` (default: `ModelConfig()`); returns a JSON-able dict.
 
-    Keys: `forward_ms_median`, `forward_ms_p90` (batch 1, bf16, wall clock),
+    Keys: `precision` (chosen for this CPU), `forward_ms_median`, `forward_ms_p90` (batch 1,
+    that precision, wall clock),
     `forward_cpu_ms_median` (process CPU time of the same calls: with one thread, what an
-    idle core would take, a steadier figure on a shared machine), `forward_fp32_ms_median`,
-    `grouping_ms_median`, `train_samples_per_s` (batch `train_batch`, bf16, median step),
+    idle core would take, a steadier figure on a shared machine), `forward_bf16_ms_median`,
+    `forward_fp32_ms_median`, `grouping_ms_median`, `train_samples_per_s` (batch
+    `train_batch`, that precision, median step),
     `train_samples_per_cpu_s`, and the settings used. Sets torch's thread count to
     `num_threads` for the run (1 by default, as in the per-process predictor workers of
     design §10) and restores it.
@@ -90,8 +96,10 @@ def bench_n2m_forward(
 
             return run
 
-        fwd, fwd_cpu = _times_ms(forward(True), repeats, warmup=5)
-        fwd32, _ = _times_ms(forward(False), max(10, repeats // 2), warmup=3)
+        bf16 = native_bf16()
+        fwd, fwd_cpu = _times_ms(forward(bf16), repeats, warmup=5)
+        other, _ = _times_ms(forward(not bf16), max(10, repeats // 2), warmup=3)
+        fwd16, fwd32 = (fwd, other) if bf16 else (other, fwd)
         grouping, _ = _times_ms(lambda: group_batch(clouds[:1], levels), repeats, warmup=3)
 
         poses = torch.from_numpy(rng.normal(0, 0.5, (train_batch, 3)).astype(np.float32))
@@ -103,9 +111,11 @@ def bench_n2m_forward(
         train_cpu_s = (time.process_time() - c0) / max(1, result.steps)
         step_s = statistics.median(h["step_s"] for h in result.history)
         return {
+            "precision": precision(),
             "forward_ms_median": statistics.median(fwd),
             "forward_ms_p90": _p90(fwd),
             "forward_cpu_ms_median": statistics.median(fwd_cpu),
+            "forward_bf16_ms_median": statistics.median(fwd16),
             "forward_fp32_ms_median": statistics.median(fwd32),
             "grouping_ms_median": statistics.median(grouping),
             "train_samples_per_s": train_batch / step_s,
@@ -171,6 +181,7 @@ def bench_n2m_inference(
         for stage in ("filter", "forward", "sampling", "footprint"):
             out[f"{stage}_ms_median"] = statistics.median(r.timing_ms[stage] for r in results)
         out.update(
+            precision="bf16" if inference.config.bf16 else "fp32",
             checkpoint=checkpoint,
             repeats=repeats,
             num_threads=num_threads,

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from n2m_drake.cpu import native_bf16
 from n2m_drake.n2m.grouping import CloudGroups
 from n2m_drake.n2m.losses import LossConfig, n2m_loss
 from n2m_drake.n2m.model import N2MNet
@@ -42,7 +43,8 @@ class TrainConfig:
             would overrun it, the schedule is shortened to fit (see `fit`).
         min_lr_ratio: the cosine decays the lr to this fraction of `lr`.
         grad_clip_norm: clip the global gradient norm (None: no clipping).
-        bf16_autocast: run the network under bf16 autocast (the loss stays fp32).
+        bf16_autocast: run the network under bf16 autocast (the loss stays fp32); by default
+            only where the CPU runs bf16 natively (`n2m_drake.cpu.native_bf16`).
         fixed_covariance_fraction: for this first fraction of the run the head's
             covariances are held at their initial value (`GMMHeadConfig.init_std`), then
             learned. Learning Σ from the first step lets the mixture widen along the
@@ -60,7 +62,7 @@ class TrainConfig:
     max_time_s: float | None = None
     min_lr_ratio: float = 0.05
     grad_clip_norm: float | None = 1.0
-    bf16_autocast: bool = True
+    bf16_autocast: bool = field(default_factory=native_bf16)
     fixed_covariance_fraction: float = 0.5
 
 

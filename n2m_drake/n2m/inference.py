@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from n2m_drake.cpu import native_bf16
 from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
@@ -54,7 +55,8 @@ class InferenceConfig:
         num_samples: mixture draws after the mode means.
         occupancy_resolution_m, occupancy_min_height_m, occupancy_max_height_m: the grid the
             footprint is checked against.
-        bf16: run the network under bf16 autocast (as trained).
+        bf16: run the network under bf16 autocast; by default only where the CPU runs bf16
+            natively (`n2m_drake.cpu.native_bf16`), fp32 elsewhere.
         seed: seeds the point draw and the mixture samples (the same input gives the same pose).
     """
 
@@ -66,7 +68,7 @@ class InferenceConfig:
     occupancy_resolution_m: float = 0.02
     occupancy_min_height_m: float = 0.05
     occupancy_max_height_m: float = 2.0
-    bf16: bool = True
+    bf16: bool = field(default_factory=native_bf16)
     seed: int = 0
 
 

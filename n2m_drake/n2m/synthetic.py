@@ -33,6 +33,7 @@ from itertools import permutations
 import numpy as np
 import torch
 
+from n2m_drake.cpu import native_bf16
 from n2m_drake.n2m.encoders import PointBertConfig
 from n2m_drake.n2m.fitting import Batch, FitResult, TrainConfig, fit
 from n2m_drake.n2m.gmm import GMMHeadConfig
@@ -222,12 +223,13 @@ def iterate_batches(
 def predict_mixtures(
     model: N2MNet, dataset: SyntheticDataset, batch_size: int = 64
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted component means (n, K, 3) and weights (n, K) for every scene (bf16)."""
+    """Predicted component means (n, K, 3) and weights (n, K) for every scene (bf16 where
+    native)."""
     model.eval()
     means, weights = [], []
     pts = torch.from_numpy(dataset.points)
     groups = dataset.groups.to_torch()
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=native_bf16()):
         for s in range(0, len(dataset), batch_size):
             sl = slice(s, s + batch_size)
             p = model(pts[sl], groups.index(sl))

@@ -11,10 +11,12 @@ The successful rollouts of ``--data`` are split *by rollout* into train / valida
 (`N2MDataset`, ``--val_fraction``); every kept viewpoint of a rollout is one item, rendered and
 augmented on the fly in a DataLoader worker, which also computes the FPS + kNN grouping, while
 the main process trains (`fitting.fit`: AdamW, warm-up + cosine over the whole run, bf16 autocast
-with the loss in fp32). After every epoch the validation NLL (fixed samples: epoch 0's
+where the CPU runs bf16 natively, else fp32 — `n2m_drake.cpu` — with the loss in fp32). After
+every epoch the validation NLL (fixed samples: epoch 0's
 transforms) and the mode-mean errors are measured and the run directory is updated atomically:
 
 ``config.json``      everything resolved (model, loss, optimizer, augmentation, data split)
+                     and ``machine``: the CPU, torch's capability and the precision chosen
 ``metrics.json``     per-epoch train loss terms, validation NLL / errors, times
 ``checkpoint_last.pt`` model + optimizer + schedule state (``--resume`` continues from it,
                      giving the same weights as an uninterrupted run)
@@ -44,6 +46,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Subset
 
+from n2m_drake.cpu import cpu_info, native_bf16
 from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader, one_thread_beside_workers
 from n2m_drake.n2m.data.render import RenderParams
@@ -62,6 +65,8 @@ from n2m_drake.n2m.model import (
 from n2m_drake.runs import flatten_dict, make_run_dir, write_json
 
 CONFIG = "config.json"
+# config.json also records the CPU the run trained on (model, torch capability, precision).
+MACHINE_KEY = "machine"
 METRICS = "metrics.json"
 CHECKPOINT_LAST = "checkpoint_last.pt"
 CHECKPOINT_BEST = "checkpoint_best.pt"
@@ -135,7 +140,8 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
-        data = dict(data)
+        """The config of a `to_dict` (a stored config.json's `machine` record is ignored)."""
+        data = {k: v for k, v in data.items() if k != MACHINE_KEY}
         augment = dict(data["augment"])
         augment["render"] = RenderParams(**augment["render"])
         return cls(
@@ -180,8 +186,10 @@ def mode_errors(params: GMMParams, poses: torch.Tensor) -> tuple[np.ndarray, np.
 
 
 @torch.inference_mode()
-def validate(model: N2MNet, loader, bf16: bool = True) -> dict[str, float]:
-    """Mean NLL and nearest-mode errors over `loader` (empty loader: NaNs)."""
+def validate(model: N2MNet, loader, bf16: bool | None = None) -> dict[str, float]:
+    """Mean NLL and nearest-mode errors over `loader` (empty loader: NaNs); `bf16` None:
+    where the CPU runs it natively."""
+    bf16 = native_bf16() if bf16 is None else bf16
     model.eval()
     nll, pos, yaw = [], [], []
     for collated in loader:
@@ -510,8 +518,10 @@ def main(argv: list[str] | None = None) -> Path:
         run_dir = args.resume
         if not (run_dir / CONFIG).is_file() or not (run_dir / CHECKPOINT_LAST).is_file():
             raise SystemExit(f"--resume: {run_dir} has no {CONFIG} / {CHECKPOINT_LAST}")
-        config = RunConfig.from_dict(json.loads((run_dir / CONFIG).read_text()))
-        stored = flatten_dict(json.loads((run_dir / CONFIG).read_text()))
+        stored = json.loads((run_dir / CONFIG).read_text())
+        stored.pop(MACHINE_KEY, None)
+        config = RunConfig.from_dict(stored)
+        stored = flatten_dict(stored)
         if stored != flatten_dict(json.loads(json.dumps(config.to_dict()))):
             raise SystemExit(f"--resume: {run_dir / CONFIG} does not round-trip")
         resume = True
@@ -519,7 +529,7 @@ def main(argv: list[str] | None = None) -> Path:
         config = config_from_args(args)
         label = config.model.encoder.name + ("_debug" if args.debug else "")
         run_dir = make_run_dir(args.output_dir, config.task, label, config.seed)
-        write_json(run_dir / CONFIG, config.to_dict())
+        write_json(run_dir / CONFIG, config.to_dict() | {MACHINE_KEY: cpu_info()})
         resume = False
     metrics = train(config, run_dir, progress=not args.no_progress, resume=resume)
     if args.copy_to is not None:
@@ -531,7 +541,9 @@ def main(argv: list[str] | None = None) -> Path:
             sys.argv[1:] if argv is None else argv
         )
         write_json(args.copy_to.with_suffix(".metrics.json"), metrics | {"command": command})
-        write_json(args.copy_to.with_suffix(".config.json"), config.to_dict())
+        write_json(
+            args.copy_to.with_suffix(".config.json"), config.to_dict() | {MACHINE_KEY: cpu_info()}
+        )
     print(f"n2m.train: best val NLL {metrics['best_val_nll']} -> {run_dir}", flush=True)
     return run_dir
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from n2m_drake.cpu import native_bf16
 from n2m_drake.n2m import pretrain as pretrain_module
 from n2m_drake.n2m import train as train_module
 from n2m_drake.n2m.data.augment import AugmentConfig
@@ -48,6 +49,9 @@ def test_debug_cli_writes_a_complete_run_dir(tmp_path, rollout_factory):
     assert set(metrics["train_rollouts"]).isdisjoint(metrics["val_rollouts"])
     assert all(math.isfinite(h["val_nll"]) for h in metrics["history"])
     config = json.loads((run_dir / "config.json").read_text())
+    machine = config.pop("machine")
+    assert machine["precision"] == ("bf16" if native_bf16() else "fp32")
+    assert machine["torch_cpu_capability"] and machine["cpu_model"]
     assert json.loads(json.dumps(train_module.RunConfig.from_dict(config).to_dict())) == config
     best = load_checkpoint(run_dir / "checkpoint_best.pt")
     assert best.extra["task"] == "synthetic"
