@@ -26,6 +26,7 @@ from pydrake.multibody.parsing import ModelDirective
 from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.sensors import CameraConfig
 
+from n2m_drake.cli import UserError
 from n2m_drake.paths import repo_path
 from n2m_drake.predictors.config import N2M, PredictorConfig, Stay
 
@@ -33,7 +34,7 @@ TASKS = ("pick", "drop", "close_drawer", "close_door", "pick_drop")
 ARM_NUM_JOINTS = 7
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """A scenario could not be loaded; the message names the field and the fix."""
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from n2m_drake.cli import UserError
 from n2m_drake.n2m.encoders import (
     EncoderConfig,
     PointBertConfig,
@@ -99,7 +100,7 @@ def build_model(config: ModelConfig, seed: int = 0) -> N2MNet:
         return N2MNet(config.encoder, config.head)
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """A checkpoint file is unreadable, malformed, or does not fit the expected model."""
 
 

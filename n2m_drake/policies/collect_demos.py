@@ -3,7 +3,7 @@
 Example::
 
     python -m n2m_drake.policies.collect_demos --task pick --num 150 \\
-        --output_dir artifacts/demos/pick --workers 2
+        --output_dir outputs/demos/pick --workers 2
 
 Episode i uses seed ``base_seed * 1_000_000 + i`` (scene randomization and
 execution noise) and starts at reference pose ``i mod K`` offset uniformly by
@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from n2m_drake.cli import StopSignalError, UserError, check_output_dir, positive_int, run_main
 from n2m_drake.policies.demos import DemoWriter
 from n2m_drake.policies.rollout import StartPose
 from n2m_drake.policies.trials import PolicySpec, TrialSpec, run_trials
@@ -70,14 +71,17 @@ def main(argv=None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--task", required=True, choices=task_names())
-    parser.add_argument("--num", type=int, required=True, help="episodes to record in total")
+    parser.add_argument(
+        "--num", type=positive_int, required=True, help="episodes to record in total"
+    )
     parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     parser.add_argument("--pos_noise_m", type=float, default=0.03)
     parser.add_argument("--yaw_noise_deg", type=float, default=3.0)
     parser.add_argument("--action_noise_m", type=float, default=0.005)
     args = parser.parse_args(argv)
+    check_output_dir(args.output_dir)
 
     params = {
         "base_seed": args.seed,
@@ -87,22 +91,34 @@ def main(argv=None) -> int:
     }
     writer = DemoWriter(args.output_dir, args.task, metadata={"collect": params})
     if writer.manifest["metadata"].get("collect", params) != params:
-        parser.error(
-            f"{args.output_dir} was collected with {writer.manifest['metadata']['collect']}; "
+        raise UserError(
+            f"--output_dir: {args.output_dir} was collected with "
+            f"{writer.manifest['metadata']['collect']}; "
             "use the same parameters to resume, or another directory"
         )
     todo = [i for i in range(args.num) if i not in writer.done_indices]
     trials = demo_trials(args.task, todo, **params)
     t0 = time.perf_counter()
     bar = tqdm(total=args.num, initial=args.num - len(todo), desc=f"demos {args.task}", unit="ep")
-    for trial, outcome in run_trials(trials, PolicySpec("expert"), workers=args.workers):
+
+    def record(trial, outcome) -> None:
         writer.add(
             trial.index,
             outcome.episode,
             info={"reason": outcome.reason, "sim_time_s": outcome.sim_time_s},
         )
         bar.update(1)
-    bar.close()
+
+    try:
+        run_trials(trials, PolicySpec("expert"), record, workers=args.workers)
+    except StopSignalError as e:
+        raise StopSignalError(
+            e.signum,
+            f"{e}: {len(writer.manifest['episodes'])} finished episodes are kept in "
+            f"{args.output_dir}; the same command resumes",
+        ) from None
+    finally:
+        bar.close()
     episodes = writer.manifest["episodes"]
     successes = sum(e["success"] for e in episodes)
     print(
@@ -113,4 +129,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

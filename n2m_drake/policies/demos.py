@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cli import UserError
 from n2m_drake.runs import write_atomic, write_json
 
 FORMAT_VERSION = 1
@@ -45,7 +46,7 @@ ACTION_NAMES = ("dx_m", "dy_m", "dz_m", "dyaw_rad", "gripper_close")
 EPISODE_KEYS = ("images", "proprio", "actions", "X_WB", "seed", "success")
 
 
-class DemoFormatError(ValueError):
+class DemoFormatError(UserError, ValueError):
     """A demo file or manifest is missing, truncated, corrupt or of another version."""
 
 

@@ -26,9 +26,24 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from n2m_drake.cli import (
+    UserError,
+    check_output_dir,
+    check_output_file,
+    nonneg_float,
+    positive_float,
+    positive_int,
+    run_main,
+)
 from n2m_drake.paths import ARTIFACTS_DIR
 from n2m_drake.policies.rollout import StartPose
-from n2m_drake.policies.trials import PolicySpec, TrialSpec, run_trials, wilson_interval
+from n2m_drake.policies.trials import (
+    PolicySpec,
+    TrialSpec,
+    check_policy,
+    run_trials,
+    wilson_interval,
+)
 from n2m_drake.runs import make_run_dir, write_json
 from n2m_drake.tasks import make_task, task_names
 from n2m_drake.tasks.regions import REGIONS
@@ -37,7 +52,9 @@ DEFAULT_POLICY = "cnn"
 
 
 def resolve_policy(task: str, policy: str | None) -> PolicySpec:
-    """Maps the --policy argument to a PolicySpec; missing checkpoints are a clear error."""
+    """Maps the --policy argument to a PolicySpec whose checkpoint is loaded and checked
+    here (`check_policy`), before any worker starts: a missing, corrupt or wrong-kind file is
+    a one-line user error."""
     if policy == "expert":
         return PolicySpec("expert")
     policy = policy or DEFAULT_POLICY
@@ -45,8 +62,8 @@ def resolve_policy(task: str, policy: str | None) -> PolicySpec:
     if path.suffix != ".pt":
         path = ARTIFACTS_DIR / "policies" / task / f"{policy}.pt"
     if not path.is_file():
-        raise FileNotFoundError(f"no policy checkpoint at {path} (train one with policies.train)")
-    return PolicySpec("learned", str(path))
+        raise UserError(f"--policy: no policy checkpoint at {path} (train one with policies.train)")
+    return check_policy(PolicySpec("learned", str(path)))
 
 
 def grid_offsets(half_m: float, step_m: float, yaw_offsets_deg=(0.0,)) -> list[tuple]:
@@ -84,11 +101,11 @@ def make_trials(
     elif poses.startswith("region:"):
         region = poses.split(":", 1)[1]
         if region not in REGIONS:
-            raise ValueError(f"unknown region {region!r}; choose one of {sorted(REGIONS)}")
+            raise UserError(f"--poses: unknown region {region!r}; choose one of {sorted(REGIONS)}")
         for i in range(trials):
             add(StartPose(region=region, reference=i % task.num_modes))
     else:
-        raise ValueError(f"--poses must be reference, grid or region:<name>, got {poses!r}")
+        raise UserError(f"--poses must be reference, grid or region:<name>, got {poses!r}")
     return specs
 
 
@@ -97,7 +114,8 @@ def evaluate(task: str, policy_spec: PolicySpec, trials: list[TrialSpec], worker
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(trials), desc=f"eval {task} {policy_spec.label()}", unit="trial")
-    for trial, outcome in run_trials(trials, policy_spec, workers=workers):
+
+    def record(trial, outcome) -> None:
         results.append(
             {
                 "index": trial.index,
@@ -107,7 +125,11 @@ def evaluate(task: str, policy_spec: PolicySpec, trials: list[TrialSpec], worker
             }
         )
         bar.update(1)
-    bar.close()
+
+    try:
+        run_trials(trials, policy_spec, record, workers=workers)
+    finally:
+        bar.close()
     results.sort(key=lambda r: r["index"])
     n = len(results)
     successes = sum(r["success"] for r in results)
@@ -136,26 +158,26 @@ def main(argv=None) -> int:
     parser.add_argument("--task", required=True, choices=task_names())
     parser.add_argument("--policy", default=None, help="expert | name | checkpoint.pt")
     parser.add_argument("--poses", default="reference")
-    parser.add_argument("--trials", type=int, default=20)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--trials", type=positive_int, default=20)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--grid_half_m", type=float, default=0.3)
-    parser.add_argument("--grid_step_m", type=float, default=0.1)
+    parser.add_argument("--grid_half_m", type=nonneg_float, default=0.3)
+    parser.add_argument("--grid_step_m", type=positive_float, default=0.1)
     parser.add_argument("--output_dir", type=Path, default=Path("outputs"))
     parser.add_argument("--copy_to", type=Path, default=None, help="also write metrics here")
     args = parser.parse_args(argv)
-    try:
-        spec = resolve_policy(args.task, args.policy)
-        trials = make_trials(
-            args.task,
-            args.poses,
-            args.trials,
-            args.seed,
-            half_m=args.grid_half_m,
-            step_m=args.grid_step_m,
-        )
-    except (FileNotFoundError, ValueError) as e:
-        parser.error(str(e))
+    check_output_dir(args.output_dir)
+    if args.copy_to is not None:
+        check_output_file(args.copy_to, "--copy_to")
+    spec = resolve_policy(args.task, args.policy)
+    trials = make_trials(
+        args.task,
+        args.poses,
+        args.trials,
+        args.seed,
+        half_m=args.grid_half_m,
+        step_m=args.grid_step_m,
+    )
     metrics = evaluate(args.task, spec, trials, args.workers)
     metrics.update(
         poses=args.poses,
@@ -178,4 +200,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual torch alias)
 from torch import Tensor, nn
 
+from n2m_drake.cli import UserError
 from n2m_drake.policies.demos import PROPRIO_NAMES
 from n2m_drake.policies.networks import CONTINUOUS_DIM, config_to_dict
 from n2m_drake.runs import write_atomic
@@ -46,7 +47,7 @@ CHECKPOINT_VERSION = 1
 EXECUTION_MODES = ("ensemble", "receding")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A policy checkpoint is missing, corrupt, of another version, or does not match."""
 
 

@@ -2,21 +2,21 @@
 
 Diagrams and Contexts don't pickle, so workers receive plain specs, build
 everything themselves and cache the policy (a network is loaded once per
-worker). Workers use ``spawn`` (safe with EGL/Meshcat in the parent) and one
-thread each for torch and BLAS. A trial's outcome depends only on its spec, so
-``workers=1`` and ``workers=2`` give the same per-trial results.
+worker). Workers run in `n2m_drake.pool` (``spawn``, stopped cleanly by SIGTERM or
+Ctrl-C) with one thread each for torch and BLAS. A trial's outcome depends only on its
+spec, so ``workers=1`` and ``workers=2`` give the same per-trial results.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import multiprocessing
+import functools
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 from n2m_drake.policies.rollout import Outcome, StartPose, rollout
+from n2m_drake.pool import run_pool
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,15 @@ def make_policy(spec: PolicySpec, task):
     raise ValueError(f"unknown policy kind {spec.kind!r} (expert or learned)")
 
 
+def check_policy(spec: PolicySpec) -> PolicySpec:
+    """Loads a learned policy here, before any worker starts: a missing, corrupt or
+    wrong-kind checkpoint is one `CheckpointError` naming the file (a user error), not one
+    traceback per worker. The policy stays cached for trials run in this process."""
+    if spec.kind != "expert":
+        make_policy(spec, None)  # an unknown kind raises too
+    return spec
+
+
 def run_trial(trial: TrialSpec, policy_spec: PolicySpec) -> Outcome:
     """One trial in this process."""
     from n2m_drake.tasks import make_task
@@ -85,44 +94,24 @@ def worker_init() -> None:
         pass
 
 
-def _run_indexed(args):
-    trial, policy_spec = args
-    return trial.index, run_trial(trial, policy_spec)
-
-
 def run_trials(
     trials: Iterable[TrialSpec],
     policy_spec: PolicySpec,
+    on_result: Callable[[TrialSpec, Outcome], None],
     *,
     workers: int = 1,
-    on_result: Callable[[TrialSpec, Outcome], None] | None = None,
-) -> Iterator[tuple[TrialSpec, Outcome]]:
-    """Yields (trial, outcome) as trials finish (any order with several workers)."""
-    trials = list(trials)
-    by_index = {t.index: t for t in trials}
-    if workers <= 1:
-        worker_init()
-        for trial in trials:
-            outcome = run_trial(trial, policy_spec)
-            if on_result:
-                on_result(trial, outcome)
-            yield trial, outcome
-        return
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(
-        max_workers=workers, mp_context=context, initializer=worker_init
-    ) as pool:
-        futures = [pool.submit(_run_indexed, (t, policy_spec)) for t in trials]
-        try:
-            for future in concurrent.futures.as_completed(futures):
-                index, outcome = future.result()
-                trial = by_index[index]
-                if on_result:
-                    on_result(trial, outcome)
-                yield trial, outcome
-        finally:
-            for f in futures:
-                f.cancel()
+) -> None:
+    """Calls ``on_result(trial, outcome)`` in this process as trials finish (any order with
+    several workers). SIGTERM / SIGINT stop the workers after the finished trials were
+    passed on and raise `cli.Interrupted` (see `n2m_drake.pool.run_pool`)."""
+    queue = iter(list(trials))
+    run_pool(
+        functools.partial(run_trial, policy_spec=policy_spec),
+        lambda in_flight: next(queue, None),
+        on_result,
+        workers=workers,
+        initializer=worker_init,
+    )
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from n2m_drake.cli import UserError
 from n2m_drake.n2m.data import collect as collect_module
 from n2m_drake.n2m.data.rollouts import (
     Rollout,
@@ -58,7 +59,7 @@ def test_stops_at_successes_and_resumes_after_a_kill(tmp_path, fake_trials):
     # Asking again for what is there runs nothing; other parameters are refused.
     collect_module.collect("pick", spec, tmp_path, 5, progress=False)
     assert len(fake_trials["indices"]) == 7
-    with pytest.raises(ValueError, match="use the same parameters"):
+    with pytest.raises(UserError, match="use the same parameters"):
         collect_module.collect("pick", spec, tmp_path, 6, base_seed=1, progress=False)
 
 

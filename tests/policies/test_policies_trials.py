@@ -1,5 +1,6 @@
 """Trial runner: serial and parallel runs give identical per-trial outcomes."""
 
+from n2m_drake.cli import UserError
 from n2m_drake.policies.evaluate import make_trials, resolve_policy
 from n2m_drake.policies.trials import PolicySpec, run_trials, wilson_interval
 
@@ -13,8 +14,9 @@ def _strip(outcome):
 def test_serial_and_parallel_agree():
     trials = make_trials("pick", "region:collection", 2, seed=4)
     spec = PolicySpec("expert")
-    serial = {t.index: _strip(o) for t, o in run_trials(trials, spec, workers=1)}
-    parallel = {t.index: _strip(o) for t, o in run_trials(trials, spec, workers=2)}
+    serial, parallel = {}, {}
+    run_trials(trials, spec, lambda t, o: serial.update({t.index: _strip(o)}), workers=1)
+    run_trials(trials, spec, lambda t, o: parallel.update({t.index: _strip(o)}), workers=2)
     assert serial == parallel
     # Region draws differ between trials but are fixed by the seed.
     starts = [serial[i]["X_WB_start"] for i in sorted(serial)]
@@ -31,9 +33,9 @@ def test_wilson_interval():
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     import pytest
 
-    with pytest.raises(FileNotFoundError, match="no policy checkpoint"):
+    with pytest.raises(UserError, match="no policy checkpoint"):
         resolve_policy("pick", str(tmp_path / "nope.pt"))
-    with pytest.raises(ValueError, match="region"):
+    with pytest.raises(UserError, match="region"):
         make_trials("pick", "region:moon", 1, 0)
 
 

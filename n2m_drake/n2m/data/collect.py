@@ -3,7 +3,7 @@
 Example::
 
     python -m n2m_drake.n2m.data.collect --task pick --policy expert --successes 20 \\
-        --output_dir artifacts/n2m_rollouts/pick --workers 2
+        --output_dir outputs/n2m_rollouts/pick --workers 2
 
 Trial i uses seed ``base_seed * 1_000_000 + i``: it fixes the scene randomization, the task
 reset, the start pose (uniform in the task's ``--region`` around reference pose i mod K,
@@ -14,17 +14,17 @@ masked), the head camera's pose in the base frame, the robot's pixel mask and th
 position; then the policy runs. Every finished
 trial, success or not, is written atomically with its manifest entry (format:
 ``n2m_drake/n2m/data/rollouts.py``). Collection stops once ``--successes`` trials succeeded (with
-W workers up to W − 1 trials that were already running finish and are kept as well); a killed
-run resumes where it stopped, losing at most the trials in flight. ``--policy`` is ``expert``
-(the task's scripted expert) or the path of a learned-policy checkpoint.
+W workers up to W − 1 trials that were already running finish and are kept as well). SIGTERM
+or Ctrl-C stops the workers and keeps every finished trial; a stopped or killed run resumes
+where it stopped, losing at most the trials in flight. ``--policy`` is ``expert`` (the task's
+scripted expert) or the path of a learned-policy checkpoint, loaded and checked before any
+worker starts.
 """
 
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import itertools
-import multiprocessing
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +32,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from n2m_drake.cli import (
+    StopSignalError,
+    UserError,
+    check_output_dir,
+    positive_int,
+    run_main,
+)
 from n2m_drake.n2m.data.render import CameraModel, planar_to_matrix4
 from n2m_drake.n2m.data.rollouts import (
     Rollout,
@@ -43,7 +50,8 @@ from n2m_drake.n2m.data.rollouts import (
 )
 from n2m_drake.perception.cameras import robot_render_labels
 from n2m_drake.policies.rollout import StartPose, rollout
-from n2m_drake.policies.trials import PolicySpec, make_policy, worker_init
+from n2m_drake.policies.trials import PolicySpec, check_policy, make_policy, worker_init
+from n2m_drake.pool import run_pool
 from n2m_drake.tasks import make_task, task_names
 
 
@@ -151,9 +159,10 @@ def collect(
     """Runs trials until the directory holds `successes` successful rollouts (or
     `max_attempts` trials in all); returns the manifest's stats."""
     params = {"base_seed": base_seed, "region": region}
+    check_policy(policy)
     writer = RolloutWriter(output_dir, task, policy.label(), collect=params)
     if writer.manifest["collect"] != params:
-        raise ValueError(
+        raise UserError(
             f"{output_dir} was collected with {writer.manifest['collect']}, not {params}; "
             "use the same parameters to resume, or another --output_dir"
         )
@@ -177,32 +186,27 @@ def collect(
         disable=not progress,
     )
 
-    def on_entry(entry: dict) -> None:
+    def on_entry(trial: CollectTrial, entry: dict) -> None:
         writer.record(entry)
         bar.update(int(entry["success"]) if writer.num_successes <= successes else 0)
         bar.set_postfix(attempts=len(writer.manifest["rollouts"]))
 
-    if workers <= 1:
-        worker_init()
-        while need_more(0):
-            on_entry(run_collect_trial(make(next(todo))))
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=worker_init
-        ) as pool:
-            pending: set = set()
-            while True:
-                while len(pending) < workers and need_more(len(pending)):
-                    pending.add(pool.submit(run_collect_trial, make(next(todo))))
-                if not pending:
-                    break
-                finished, pending = concurrent.futures.wait(
-                    pending, return_when=concurrent.futures.FIRST_COMPLETED
-                )
-                for future in finished:
-                    on_entry(future.result())
-    bar.close()
+    try:
+        run_pool(
+            run_collect_trial,
+            lambda in_flight: make(next(todo)) if need_more(in_flight) else None,
+            on_entry,
+            workers=workers,
+            initializer=worker_init,
+        )
+    except StopSignalError as e:
+        raise StopSignalError(
+            e.signum,
+            f"{e}: {len(writer.manifest['rollouts'])} finished rollouts are kept in "
+            f"{output_dir}; the same command resumes",
+        ) from None
+    finally:
+        bar.close()
     entries = writer.manifest["rollouts"]
     stats = writer.manifest.get("stats", {})
     stats = {
@@ -226,20 +230,23 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--task", required=True, choices=task_names())
     parser.add_argument("--policy", default="expert", help="expert, or a checkpoint path")
-    parser.add_argument("--successes", type=int, required=True, help="successful rollouts")
+    parser.add_argument("--successes", type=positive_int, required=True, help="successful rollouts")
     parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     parser.add_argument(
         "--region", default="collection", choices=("collection", "reachability", "task_area")
     )
-    parser.add_argument("--max_attempts", type=int, default=None, help="default 20 × successes")
+    parser.add_argument(
+        "--max_attempts", type=positive_int, default=None, help="default 20 × successes"
+    )
     args = parser.parse_args(argv)
+    check_output_dir(args.output_dir)
     if args.policy == "expert":
         policy = PolicySpec("expert")
     else:
         if not Path(args.policy).is_file():
-            parser.error(f"--policy: {args.policy} is neither 'expert' nor a checkpoint file")
+            raise UserError(f"--policy: {args.policy} is neither 'expert' nor a checkpoint file")
         policy = PolicySpec("learned", checkpoint=str(args.policy))
     stats = collect(
         args.task,
@@ -259,4 +266,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cli import UserError
 from n2m_drake.n2m.data.render import CameraModel
 from n2m_drake.perception.camera import CameraIntrinsics
 from n2m_drake.perception.cloud import PointCloudXYZRGB
@@ -71,7 +72,7 @@ ROLLOUT_KEYS = (
 )
 
 
-class RolloutFormatError(ValueError):
+class RolloutFormatError(UserError, ValueError):
     """A rollout file or manifest is missing, truncated, corrupt or of another version."""
 
 

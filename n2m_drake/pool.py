@@ -1,0 +1,148 @@
+"""Worker pools that stop cleanly: trials in spawned processes, stopped by SIGTERM or Ctrl-C
+without losing a finished result or leaving a process behind.
+
+:func:`run_pool` hands tasks to ``workers`` processes (``spawn``: safe with EGL and Meshcat in
+the parent) and passes each result to ``on_result`` in the parent, which records it (a
+manifest written atomically per result). On SIGTERM or SIGINT the parent stops submitting,
+records the results that had already come back, terminates the workers (a task in flight is
+lost; a finished one never is) and raises :class:`~n2m_drake.cli.StopSignalError`, which
+``cli.run_main`` prints as one line. Workers ignore SIGINT: Ctrl-C reaches the whole process
+group, and the parent alone decides how they stop. ``workers <= 1`` runs the tasks in this
+process with the same signal handling.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import functools
+import multiprocessing
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from n2m_drake.cli import StopSignalError
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+class SignalStop:
+    """Turns SIGTERM and SIGINT into :class:`StopSignalError`: raised at once while ``armed``
+    (the parent is waiting on workers, or runs a task itself), else at the next ``check``,
+    so recording a result is never cut in half."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self.armed = False
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+        if self.armed:
+            self.armed = False
+            raise StopSignalError(signum)
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise StopSignalError(self.signum)
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[SignalStop]:
+        """Installs the handlers (main thread only: elsewhere signals cannot be handled)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        previous = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
+        try:
+            yield self
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    @contextlib.contextmanager
+    def armed_section(self) -> Iterator[None]:
+        self.check()
+        self.armed = True
+        try:
+            yield
+        finally:
+            self.armed = False
+
+
+def _init_worker(initializer: Callable[[], None] | None) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if initializer is not None:
+        initializer()
+
+
+def terminate_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
+    """Terminates the pool's workers now (their tasks are lost) and reaps them.
+
+    ``ProcessPoolExecutor`` has no public way to stop a running task before Python 3.14
+    (``terminate_workers``); its ``_processes`` map is the documented-by-source way there.
+    """
+    for process in list((pool._processes or {}).values()):
+        process.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run_pool(
+    fn: Callable[[Any], Any],
+    next_task: Callable[[int], Any | None],
+    on_result: Callable[[Any, Any], None],
+    *,
+    workers: int,
+    initializer: Callable[[], None] | None = None,
+) -> None:
+    """Calls ``on_result(task, fn(task))`` in this process for every task, as tasks finish.
+
+    ``next_task(in_flight)`` gives the next task, or None to submit nothing more (it is asked
+    again after each result, so it can stop on what ``on_result`` recorded); at most
+    ``workers`` tasks are in flight. ``fn``, the tasks and the results must pickle;
+    ``initializer`` runs once per worker. Raises :class:`StopSignalError` on SIGTERM / SIGINT
+    after recording what had finished; on any error the workers are terminated, not awaited.
+    """
+    stop = SignalStop()
+    with stop.installed():
+        if workers <= 1:
+            if initializer is not None:
+                initializer()
+            while (task := next_task(0)) is not None:
+                with stop.armed_section():
+                    result = fn(task)
+                on_result(task, result)
+                stop.check()
+            return
+        pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=functools.partial(_init_worker, initializer),
+        )
+        pending: dict[concurrent.futures.Future, Any] = {}
+        finished = False
+        try:
+            while True:
+                while len(pending) < workers and (task := next_task(len(pending))) is not None:
+                    pending[pool.submit(fn, task)] = task
+                if not pending:
+                    break
+                with stop.armed_section():
+                    done, _ = concurrent.futures.wait(
+                        pending, return_when=concurrent.futures.FIRST_COMPLETED
+                    )
+                for future in done:
+                    on_result(pending.pop(future), future.result())
+                stop.check()
+            finished = True
+        except StopSignalError:
+            # Results that came back before the signal are recorded, not redone.
+            for future, task in list(pending.items()):
+                if future.done() and not future.cancelled() and future.exception() is None:
+                    on_result(task, future.result())
+            raise
+        finally:
+            if finished:
+                pool.shutdown(wait=True)
+            else:
+                terminate_pool(pool)
