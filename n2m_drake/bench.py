@@ -117,6 +117,13 @@ def bench_predictors() -> dict:
     return run()
 
 
+def bench_planner() -> dict:
+    """OMPL base plans across the pick_drop room, table and bin as obstacles (≤ 20 ms)."""
+    from n2m_drake.planning.bench import bench_planner as run
+
+    return run()
+
+
 SECTIONS: dict[str, Callable[[], dict]] = {
     "sim": bench_sim,
     "render": bench_render,
@@ -125,6 +132,7 @@ SECTIONS: dict[str, Callable[[], dict]] = {
     "n2m_model": bench_n2m_model,
     "n2m": bench_n2m,
     "predictors": bench_predictors,
+    "planner": bench_planner,
 }
 
 
