@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cli import UserError, check_output_file, run_main
 from n2m_drake.cpu import cpu_info
 from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.runs import write_json
@@ -156,10 +157,20 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--output", type=Path, required=True, help="JSON file to write")
     args = parser.parse_args(argv)
+    check_output_file(args.output)
     names = args.only or list(SECTIONS)
     results = {}
-    if args.only and args.output.is_file():
-        results = json.loads(args.output.read_text())
+    # An empty file (e.g. just created by the caller) counts as a new one.
+    if args.only and args.output.is_file() and args.output.read_text().strip():
+        try:
+            results = json.loads(args.output.read_text())
+        except json.JSONDecodeError as e:
+            raise UserError(
+                f"--output: {args.output} is not a bench JSON ({e.msg} at line {e.lineno}); "
+                "--only keeps its other sections, so fix or remove it"
+            ) from None
+        if not isinstance(results, dict):
+            raise UserError(f"--output: {args.output} does not hold a JSON object of sections")
     for name in names:
         print(f"[bench] {name} ...", flush=True)
         section = SECTIONS[name]()
@@ -172,4 +183,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

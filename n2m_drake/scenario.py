@@ -28,7 +28,9 @@ from pydrake.systems.sensors import CameraConfig
 
 from n2m_drake.cli import UserError
 from n2m_drake.paths import repo_path
-from n2m_drake.predictors.config import N2M, PredictorConfig, Stay
+from n2m_drake.planning.config import BasePlannerConfig
+from n2m_drake.predictors.config import N2M, MobiPi, PredictorConfig, Stay
+from n2m_drake.sequence.config import SequenceConfig, sequence_problems
 
 TASKS = ("pick", "drop", "close_drawer", "close_door", "pick_drop")
 ARM_NUM_JOINTS = 7
@@ -161,7 +163,11 @@ class Scenario:
         perception: point-cloud stitching, filtering and occupancy settings.
         predictor: which base-pose predictor decides where to stand, by YAML
             tag: ``!N2M {checkpoint: …}``, ``!Reachability {}``, ``!Oracle {}``,
-            ``!MobiPi {}``, ``!Heuristic {}`` or ``!Stay {}`` (the default).
+            ``!MobiPi {}``, ``!Heuristic {}`` or ``!Stay {}`` (the default). A task
+            with several stages (pick_drop) names one per stage in ``sequence``.
+        planner: the OMPL base planner (``n2m_drake.planning.config``).
+        sequence: the stages and how the sequencer runs them
+            (``n2m_drake.sequence.config``).
         simulation_duration_s: how long ``simulate`` runs.
         target_realtime_rate: simulator pacing; 0 runs as fast as possible.
     """
@@ -176,6 +182,8 @@ class Scenario:
     policy_camera: CameraConfig = field(default_factory=lambda: default_policy_camera())
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     predictor: PredictorConfig = field(default_factory=Stay)
+    planner: BasePlannerConfig = field(default_factory=BasePlannerConfig)
+    sequence: SequenceConfig = field(default_factory=SequenceConfig)
     simulation_duration_s: float = 2.0
     target_realtime_rate: float = 0.0
 
@@ -273,6 +281,9 @@ def load_scenario(*, filename: str | Path | None = None, data: str | None = None
     ):
         if kwargs is None:
             continue
+        if "filename" in kwargs and not Path(filename).is_file():
+            found = "is a folder" if Path(filename).is_dir() else "does not exist"
+            raise ScenarioError(f"{source} {found} (the scenarios are diagrams/*.yaml)")
         raw_text = Path(filename).read_text() if "filename" in kwargs else data
         _precheck_yaml(raw_text, Scenario, source)
         try:
@@ -328,12 +339,21 @@ def _precheck_yaml(text: str, schema: type, source: str) -> None:
     try:
         tree = yaml.load(text, Loader=_TagTolerantLoader)
     except yaml.YAMLError as e:
-        raise ScenarioError(f"{source}: not valid YAML: {e}") from e
+        raise ScenarioError(f"{source}: not valid YAML{_yaml_problem(e)}") from e
     if tree is None:
         return
     if not isinstance(tree, dict):
         raise ScenarioError(f"{source}: the top level must be a mapping of Scenario fields")
     _check_node(tree, schema, "", source)
+
+
+def _yaml_problem(error: yaml.YAMLError) -> str:
+    """' at line L, column C: <problem>' of a PyYAML error (its text spans several lines)."""
+    mark = getattr(error, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+    context = getattr(error, "context", None)
+    return f"{where}: {problem}" + (f" ({context})" if context else "")
 
 
 def _check_node(node, hint, path: str, source: str) -> None:
@@ -444,12 +464,23 @@ def validate_scenario(scenario: Scenario) -> None:
         except FileNotFoundError as e:
             fail(name, str(e))
 
+    if isinstance(scenario.predictor, MobiPi) and not scenario.predictor.demos:
+        fail(
+            "predictor.demos",
+            "!MobiPi scores views against the policy's training observations: pass its demo "
+            "directory, e.g. !MobiPi {demos: outputs/demos/pick}",
+        )
     if isinstance(scenario.predictor, N2M):
         if not scenario.predictor.checkpoint:
             fail("predictor.checkpoint", "!N2M needs a checkpoint path")
         path = repo_path(scenario.predictor.checkpoint)
         if not path.is_file():
             fail("predictor.checkpoint", f"checkpoint not found at {path}")
+
+    for name, problem in scenario.planner.validate():
+        fail(f"planner.{name}", problem)
+    for name, problem in sequence_problems(scenario, [t for t in TASKS if t != "pick_drop"]):
+        fail(name, problem)
 
     model_names = {d.add_model.name for d in scenario.directives if d.add_model}
     for i, r in enumerate(scenario.randomization):

@@ -13,6 +13,7 @@ writes ``outputs/<date>/<time>_<task>_simulate_s<seed>/`` with ``scenario.yaml``
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Adder, ConstantVectorSource, Sine
 
+from n2m_drake.cli import check_output_dir, nonneg_float, run_main
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.runs import make_run_dir, write_atomic, write_json
 from n2m_drake.scenario import Scenario, load_scenario, scenario_to_yaml
@@ -40,6 +42,18 @@ class SimulationResult:
     station: Station
     metrics: dict
     run_dir: Path | None
+
+
+def recording_meshcat() -> Meshcat:
+    """A Meshcat that records for ``meshcat.html`` without announcing its server: the tool
+    exits once the file is written, so there is nothing to connect to."""
+    logger = logging.getLogger("drake")
+    level = logger.level
+    logger.setLevel(logging.WARNING)  # Drake logs "Meshcat listening ..." at INFO.
+    try:
+        return Meshcat()
+    finally:
+        logger.setLevel(level)
 
 
 def add_arm_wave(builder: DiagramBuilder, station_system, home_q) -> None:
@@ -74,7 +88,7 @@ def simulate(
         raise ValueError(f"arm_motion must be 'hold' or 'wave', got {arm_motion!r}")
     duration_s = scenario.simulation_duration_s if duration_s is None else duration_s
     t0 = time.perf_counter()
-    meshcat = Meshcat() if meshcat_html else None
+    meshcat = recording_meshcat() if meshcat_html else None
     station = build_station(scenario, meshcat=meshcat)
     builder = DiagramBuilder()
     station_system = builder.AddSystem(station.diagram)
@@ -162,13 +176,14 @@ def main(argv=None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_scenario_args(parser)
-    parser.add_argument("--duration", type=float, default=None, help="simulated seconds")
+    parser.add_argument("--duration", type=nonneg_float, default=None, help="simulated seconds")
     parser.add_argument("--output_dir", type=Path, default=Path("outputs"))
     parser.add_argument("--arm_motion", choices=("hold", "wave"), default="hold")
     parser.add_argument("--meshcat_html", action="store_true", help="write meshcat.html")
     args = parser.parse_args(argv)
     if args.scenario_file is None:
         parser.error("--scenario_file is required")
+    check_output_dir(args.output_dir)
     result = simulate(
         scenario_from_args(args),
         duration_s=args.duration,
@@ -182,8 +197,10 @@ def main(argv=None) -> int:
         f"(real-time rate {m['realtime_rate']:.2f}); {m['cloud_points']} cloud points"
     )
     print(f"run directory: {result.run_dir}")
+    if args.meshcat_html:
+        print(f"recording: {result.run_dir / 'meshcat.html'}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

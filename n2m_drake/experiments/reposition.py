@@ -22,8 +22,12 @@ import sys
 import time
 from pathlib import Path
 
+from n2m_drake.cli import check_output_file, positive_int, run_main
 from n2m_drake.paths import repo_path
 from n2m_drake.runs import write_json
+from n2m_drake.tasks import task_names
+
+PREDICTORS = ("n2m", "stay", "oracle", "heuristic", "reachability")
 
 
 def make_predictors(names: list[str], task_name: str) -> dict:
@@ -103,15 +107,18 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m n2m_drake.experiments.reposition", description=__doc__
     )
-    parser.add_argument("--task", required=True)
-    parser.add_argument("--predictors", nargs="+", default=["n2m", "stay", "oracle"])
-    parser.add_argument("--trials", type=int, default=10)
+    parser.add_argument("--task", required=True, choices=task_names())
+    parser.add_argument(
+        "--predictors", nargs="+", choices=PREDICTORS, default=["n2m", "stay", "oracle"]
+    )
+    parser.add_argument("--trials", type=positive_int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--policy", help="expert or a checkpoint (default artifacts/policies/<task>/cnn.pt)"
     )
     parser.add_argument("--output", type=Path, required=True)
     args = parser.parse_args(argv)
+    check_output_file(args.output)
     policy = args.policy or f"artifacts/policies/{args.task}/cnn.pt"
     result = run(args.task, args.predictors, args.trials, args.seed, policy)
     given = sys.argv[1:] if argv is None else argv
@@ -122,4 +129,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

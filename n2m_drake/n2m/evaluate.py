@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose, se2_inverse
 from n2m_drake.n2m.data.dataset import N2MDataset
 from n2m_drake.n2m.data.render import RenderParams
@@ -81,7 +82,10 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
     if rollouts == "val":
         metrics_file = checkpoint.with_suffix(".metrics.json")
         if not metrics_file.is_file():
-            raise FileNotFoundError(f"{metrics_file} (the split) is missing; use --rollouts all")
+            raise UserError(
+                f"{metrics_file} (the checkpoint's train/validation split) is missing; "
+                "--rollouts all evaluates on every rollout"
+            )
         held_out = set(json.loads(metrics_file.read_text())["val_rollouts"])
     else:
         held_out = set(dataset.rollout_indices)
@@ -118,7 +122,11 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
             row["inference_ms"] = result.timing_ms["total"]
             rows.append(row)
     if not rows:
-        raise ValueError(f"no held-out rollouts with kept viewpoints in {data}")
+        hint = "; --rollouts all evaluates on every rollout" if rollouts == "val" else ""
+        raise UserError(
+            f"no held-out rollouts with kept viewpoints in {data} (the checkpoint's "
+            f"validation split: {sorted(held_out) or 'none'}){hint}"
+        )
 
     def med(key):
         return float(statistics.median(row[key] for row in rows))
@@ -149,9 +157,10 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--data", type=Path, required=True, help="the rollout directory")
     parser.add_argument("--rollouts", choices=("val", "all"), default="val")
-    parser.add_argument("--views", type=int, default=10, help="viewpoints per rollout")
+    parser.add_argument("--views", type=positive_int, default=10, help="viewpoints per rollout")
     parser.add_argument("--output", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
+    check_output_file(args.output)
     result = evaluate(args.checkpoint, args.data, args.rollouts, args.views)
     result["summary"]["command"] = "python -m n2m_drake.n2m.evaluate " + " ".join(
         sys.argv[1:] if argv is None else argv
@@ -162,4 +171,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

@@ -104,6 +104,10 @@ class CheckpointError(UserError, RuntimeError):
     """A checkpoint file is unreadable, malformed, or does not fit the expected model."""
 
 
+class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
+    """No checkpoint file at the path."""
+
+
 class CheckpointConfigMismatchError(CheckpointError):
     """The checkpoint's model config differs from the expected one."""
 
@@ -154,20 +158,20 @@ def load_checkpoint(
 ) -> LoadedCheckpoint:
     """Load a checkpoint written by `save_checkpoint`.
 
-    Raises FileNotFoundError if `path` does not exist, CheckpointError if the file is
-    corrupt, truncated, not an N2M checkpoint or its weights do not fit its config, and
+    Raises CheckpointNotFoundError (a FileNotFoundError) if `path` is no file, CheckpointError
+    if the file is corrupt, truncated, not an N2M checkpoint or its weights do not fit its
+    config, and
     CheckpointConfigMismatchError (naming the differing fields) if `expected_config` is
     given and differs from the checkpoint's config.
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
+        raise CheckpointNotFoundError(f"no checkpoint at {path}")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # torch raises several types for corrupt files
-        raise CheckpointError(
-            f"{path} is not a readable checkpoint (corrupt or truncated?): {e}"
-        ) from e
+    except Exception as e:  # torch raises several types (KeyError for garbage, …)
+        # torch's own text runs over several lines; it stays in the exception's cause.
+        raise CheckpointError(f"{path} is not a readable checkpoint (corrupt or truncated?)") from e
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not an N2M checkpoint (format tag missing)")
     if payload.get("version") != CHECKPOINT_VERSION:

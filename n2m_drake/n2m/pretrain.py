@@ -23,7 +23,6 @@ import dataclasses
 import functools
 import io
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import ConcatDataset
 
+from n2m_drake.cli import check_output_dir, nonneg_int, positive_int, run_main
 from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.dataset import (
     OUTCOMES,
@@ -40,6 +40,7 @@ from n2m_drake.n2m.data.dataset import (
     make_dataloader,
     one_thread_beside_workers,
 )
+from n2m_drake.n2m.data.rollouts import read_manifest
 from n2m_drake.n2m.encoders import (
     PointBertConfig,
     PointBertEncoder,
@@ -51,6 +52,7 @@ from n2m_drake.n2m.encoders import (
 from n2m_drake.n2m.fitting import TrainConfig as OptimConfig
 from n2m_drake.n2m.fitting import lr_factor, make_optimizer
 from n2m_drake.n2m.grouping import CloudGroups
+from n2m_drake.n2m.model import CheckpointError, CheckpointNotFoundError
 from n2m_drake.runs import make_run_dir, write_atomic, write_json
 
 FORMAT = "n2m_drake.n2m.pretrained_encoder"
@@ -157,15 +159,17 @@ def load_pretrained(path: str | Path) -> tuple[dict[str, Tensor], PointBertConfi
     for a missing, corrupt or foreign file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no pretrained encoder at {path}")
+        raise CheckpointNotFoundError(f"no pretrained encoder at {path}")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path} is not a readable pretrained-encoder file: {e}") from e
+    except Exception as e:  # torch's several-line text stays in the cause
+        raise CheckpointError(
+            f"{path} is not a readable pretrained-encoder file (corrupt or truncated?)"
+        ) from e
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a pretrained-encoder file (format tag missing)")
+        raise CheckpointError(f"{path} is not a pretrained-encoder file (format tag missing)")
     if payload.get("version") != VERSION:
-        raise ValueError(f"{path} has version {payload.get('version')}, expected {VERSION}")
+        raise CheckpointError(f"{path} has version {payload.get('version')}, expected {VERSION}")
     return payload["state_dict"], encoder_config_from_dict(payload["encoder_config"])
 
 
@@ -279,12 +283,12 @@ def main(argv: list[str] | None = None) -> Path:
     )
     parser.add_argument("--data", nargs="+", required=True, help="rollout directories")
     parser.add_argument("--output_dir", default="outputs/n2m_pretrain")
-    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--epochs", type=positive_int, default=20)
     parser.add_argument("--max_minutes", type=float, default=10.0)
-    parser.add_argument("--batch_size", type=int, default=32)
+    parser.add_argument("--batch_size", type=positive_int, default=32)
     parser.add_argument("--mask_ratio", type=float, default=MaeConfig.mask_ratio)
-    parser.add_argument("--num_viewpoints", type=int, default=AugmentConfig.num_viewpoints)
-    parser.add_argument("--num_workers", type=int, default=1)
+    parser.add_argument("--num_viewpoints", type=positive_int, default=AugmentConfig.num_viewpoints)
+    parser.add_argument("--num_workers", type=nonneg_int, default=1)
     parser.add_argument(
         "--outcome",
         choices=OUTCOMES,
@@ -292,11 +296,16 @@ def main(argv: list[str] | None = None) -> Path:
         help="which rollouts' scenes to learn from: failures are unlabelled scenes for free, "
         "and keep the supervised rollouts' (held-out ones included) out of pretraining",
     )
-    parser.add_argument("--items_per_epoch", type=int, help="random items per epoch (default: all)")
+    parser.add_argument(
+        "--items_per_epoch", type=positive_int, help="random items per epoch (default: all)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--debug", action="store_true", help="tiny run, finishes in seconds")
     parser.add_argument("--no_progress", action="store_true")
     args = parser.parse_args(argv)
+    check_output_dir(args.output_dir)
+    for data in args.data:
+        read_manifest(data)  # a missing or corrupt rollout directory, before any work
     run_dir = make_run_dir(args.output_dir, "mae", "point_bert", args.seed)
     pretrain(
         args.data,
@@ -317,4 +326,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main() else 1)
+    raise SystemExit(run_main(main))

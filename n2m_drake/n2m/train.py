@@ -46,10 +46,21 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Subset
 
+from n2m_drake.cli import (
+    DefaultsHelpFormatter,
+    UserError,
+    check_output_dir,
+    check_output_file,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    run_main,
+)
 from n2m_drake.cpu import cpu_info, native_bf16
 from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader, one_thread_beside_workers
 from n2m_drake.n2m.data.render import RenderParams
+from n2m_drake.n2m.data.rollouts import read_manifest
 from n2m_drake.n2m.encoders import ENCODER_REGISTRY, encoder_config
 from n2m_drake.n2m.fitting import Batch, TrainConfig, fit, make_optimizer
 from n2m_drake.n2m.gmm import GMMHeadConfig, GMMParams
@@ -62,7 +73,9 @@ from n2m_drake.n2m.model import (
     load_checkpoint,
     save_checkpoint,
 )
+from n2m_drake.n2m.pretrain import load_pretrained
 from n2m_drake.runs import flatten_dict, make_run_dir, write_json
+from n2m_drake.tasks import task_names
 
 CONFIG = "config.json"
 # config.json also records the CPU the run trained on (model, torch capability, precision).
@@ -442,18 +455,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m n2m_drake.n2m.train",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
-    parser.add_argument("--task")
+    parser.add_argument("--task", choices=task_names())
     parser.add_argument("--data", help="rollout directory (n2m.data.collect output)")
     parser.add_argument("--output_dir", default="outputs/n2m_train", help="root of run dirs")
     parser.add_argument("--encoder", default="point_bert", choices=sorted(ENCODER_REGISTRY))
-    parser.add_argument("--num_components", type=int, help="K (default: the task's modes)")
-    parser.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS)
+    parser.add_argument("--num_components", type=positive_int, help="K (default: the task's modes)")
+    parser.add_argument("--epochs", type=positive_int, default=DEFAULT_EPOCHS)
     parser.add_argument("--max_minutes", type=float, default=15.0, help="<= 0: no limit")
-    parser.add_argument("--batch_size", type=int, default=32)
-    parser.add_argument("--lr", type=float, default=TrainConfig.lr)
-    parser.add_argument("--num_viewpoints", type=int, default=AugmentConfig.num_viewpoints)
+    parser.add_argument("--batch_size", type=positive_int, default=32)
+    parser.add_argument("--lr", type=positive_float, default=TrainConfig.lr)
+    parser.add_argument("--num_viewpoints", type=positive_int, default=AugmentConfig.num_viewpoints)
     parser.add_argument(
         "--rotation_deg", type=float, default=30.0,
         help="random planar rotation of each sample, ± (the paper: 180; see ROTATION_NOTE)",
@@ -462,16 +475,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--translation_m", type=float, default=0.3, help="random planar translation radius"
     )
     parser.add_argument("--val_fraction", type=float, default=0.2)
-    parser.add_argument("--max_rollouts", type=int, help="use the first N successful rollouts")
     parser.add_argument(
-        "--items_per_epoch", type=int, help="random training items per epoch (default: all)"
+        "--max_rollouts", type=positive_int, help="use the first N successful rollouts"
+    )
+    parser.add_argument(
+        "--items_per_epoch",
+        type=positive_int,
+        help="random training items per epoch (default: all)",
     )
     parser.add_argument(
         "--max_val_items", type=int, default=RunConfig.max_val_items,
         help="fixed random subset of the validation items (<= 0: all)",
     )  # fmt: skip
     parser.add_argument(
-        "--num_workers", type=int, default=2, help="DataLoader workers (loading is the bottleneck)"
+        "--num_workers",
+        type=nonneg_int,
+        default=2,
+        help="DataLoader workers (loading is the bottleneck)",
     )
     parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
     parser.add_argument("--seed", type=int, default=0)
@@ -514,18 +534,24 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def main(argv: list[str] | None = None) -> Path:
     args = parse_args(argv)
+    if args.copy_to is not None:
+        check_output_file(args.copy_to, "--copy_to")
     if args.resume is not None:
         run_dir = args.resume
         if not (run_dir / CONFIG).is_file() or not (run_dir / CHECKPOINT_LAST).is_file():
-            raise SystemExit(f"--resume: {run_dir} has no {CONFIG} / {CHECKPOINT_LAST}")
+            raise UserError(f"--resume: {run_dir} has no {CONFIG} / {CHECKPOINT_LAST}")
         stored = json.loads((run_dir / CONFIG).read_text())
         stored.pop(MACHINE_KEY, None)
         config = RunConfig.from_dict(stored)
         stored = flatten_dict(stored)
         if stored != flatten_dict(json.loads(json.dumps(config.to_dict()))):
-            raise SystemExit(f"--resume: {run_dir / CONFIG} does not round-trip")
+            raise UserError(f"--resume: {run_dir / CONFIG} does not round-trip")
         resume = True
     else:
+        check_output_dir(args.output_dir)
+        read_manifest(args.data)  # a missing or corrupt rollout directory, before any work
+        if args.pretrained:
+            load_pretrained(args.pretrained)
         config = config_from_args(args)
         label = config.model.encoder.name + ("_debug" if args.debug else "")
         run_dir = make_run_dir(args.output_dir, config.task, label, config.seed)
@@ -549,4 +575,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main() else 1)
+    raise SystemExit(run_main(main))

@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import pickle
-import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -246,10 +244,15 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: checkpoint file not found")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, OSError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
-        raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({e})") from e
+    except Exception as e:  # torch raises several types (KeyError for garbage, …)
+        # torch's own text runs over several lines; it stays in the exception's cause.
+        raise CheckpointError(f"{path}: corrupt or truncated checkpoint") from e
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not an n2m_drake policy checkpoint")
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(
+            f"{path}: not an n2m_drake policy checkpoint (it holds {found!r}; policies.train "
+            "writes policy checkpoints)"
+        )
     if payload.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(
             f"{path}: checkpoint version {payload.get('version')!r}, expected {CHECKPOINT_VERSION}"

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cli import check_output_file, nonneg_float, positive_float, positive_int, run_main
 from n2m_drake.policies.evaluate import evaluate, make_trials, resolve_policy
 from n2m_drake.runs import write_json
 from n2m_drake.tasks import make_task, task_names
@@ -91,10 +92,10 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--task", required=True, choices=task_names())
     parser.add_argument("--policies", nargs="+", default=["expert", "cnn"])
-    parser.add_argument("--trials", type=int, default=3, help="trials per grid cell")
-    parser.add_argument("--half_m", type=float, default=0.3)
-    parser.add_argument("--step_m", type=float, default=0.1)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--trials", type=positive_int, default=3, help="trials per grid cell")
+    parser.add_argument("--half_m", type=nonneg_float, default=0.3)
+    parser.add_argument("--step_m", type=positive_float, default=0.1)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--heading", choices=("face_target", "reference"), default="face_target",
@@ -102,7 +103,11 @@ def main(argv=None) -> int:
     )  # fmt: skip
     parser.add_argument("--output", type=Path, required=True, help="path stem for .json/.png")
     args = parser.parse_args(argv)
+    for suffix in (".json", ".png", ".svg"):
+        check_output_file(args.output.with_suffix(suffix), "--output")
     make_task(args.task)
+    # Every policy's checkpoint is checked before the first map is started.
+    specs = {name: resolve_policy(args.task, name) for name in args.policies}
     results, maps = {}, {}
     # Each policy's map is saved as soon as it is done, so a killed run resumes.
     partial_path = args.output.with_suffix(".partial.json")
@@ -122,7 +127,7 @@ def main(argv=None) -> int:
         if name in results:
             print(f"{name}: resumed from {partial_path}")
             continue
-        spec = resolve_policy(args.task, name)
+        spec = specs[name]
         trials = make_trials(
             args.task,
             "grid",
@@ -174,4 +179,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

@@ -209,5 +209,7 @@ def test_scenario_tags_carry_the_new_fields():
     scenario = load_scenario(data="{predictor: !Reachability {mode: best, ik_iterations: 15}}")
     assert isinstance(scenario.predictor, Reachability)
     assert (scenario.predictor.mode, scenario.predictor.ik_iterations) == ("best", 15)
-    scenario = load_scenario(data="{predictor: !MobiPi {paper_budget: true, kappa: 0.5}}")
+    scenario = load_scenario(
+        data="{predictor: !MobiPi {demos: outputs/demos/pick, paper_budget: true, kappa: 0.5}}"
+    )
     assert scenario.predictor.paper_budget and scenario.predictor.kappa == 0.5
