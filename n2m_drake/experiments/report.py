@@ -5,7 +5,12 @@
 
 - ``artifacts/bench.json`` (``python -m n2m_drake.bench --output artifacts/bench.json``),
 - ``artifacts/policies/<task>/<policy>_eval_reference.json`` (``policies.evaluate``),
-- ``artifacts/success_maps/<task>.json`` (``policies.success_map``).
+- ``artifacts/success_maps/<task>.json`` (``policies.success_map``),
+- ``artifacts/checkpoints/<task>.pt`` with its ``.metrics.json`` (``n2m.train --copy_to``)
+  and ``.eval.json`` (``n2m.evaluate``),
+- ``artifacts/checkpoints/ablation/<task>_<variant>.pt`` with the same files, and the
+  encoders' ``artifacts/checkpoints/pretrained/<run>/metrics.json`` (``n2m.pretrain``),
+- ``artifacts/reposition/<task>.json`` (``experiments.reposition``).
 
 Each table names the command that produced its numbers.
 """
@@ -16,6 +21,7 @@ import argparse
 import json
 from pathlib import Path
 
+from n2m_drake.cli import UserError, run_main
 from n2m_drake.paths import REPO_ROOT
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
@@ -225,14 +231,16 @@ def render(root: Path = REPO_ROOT) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m n2m_drake.experiments.report", description=__doc__
+        prog="python -m n2m_drake.experiments.report",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
     parser.add_argument("--check", action="store_true", help="fail if the README is out of date")
     args = parser.parse_args(argv)
     text = args.readme.read_text()
     if BEGIN not in text or END not in text:
-        raise SystemExit(f"{args.readme} has no {BEGIN} … {END} block")
+        raise UserError(f"{args.readme} has no {BEGIN} … {END} block")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
     new = f"{head}{BEGIN}\n{render()}{END}{tail}"
@@ -248,4 +256,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

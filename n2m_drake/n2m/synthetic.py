@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
@@ -33,6 +32,7 @@ from itertools import permutations
 import numpy as np
 import torch
 
+from n2m_drake.cli import run_main
 from n2m_drake.cpu import native_bf16
 from n2m_drake.n2m.encoders import PointBertConfig
 from n2m_drake.n2m.fitting import Batch, FitResult, TrainConfig, fit
@@ -375,4 +375,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(run_main(main))

@@ -22,10 +22,22 @@ from pathlib import Path
 
 import torch
 
+from n2m_drake.cli import (
+    DefaultsHelpFormatter,
+    UserError,
+    check_output_dir,
+    nonneg_float,
+    parse_json_object,
+    positive_float,
+    positive_int,
+    run_main,
+)
 from n2m_drake.policies.bc import CHECKPOINT_BEST, CHECKPOINT_LAST, CONFIG, TrainConfig, train_bc
+from n2m_drake.policies.demos import read_manifest
 from n2m_drake.policies.learned import ExecutionConfig
 from n2m_drake.policies.registry import POLICIES, make_config, policy_spec
 from n2m_drake.runs import make_run_dir
+from n2m_drake.tasks import task_names
 
 # Sized for ~150 demos x 60 steps at 96 px (~8k training samples per epoch) on 2 idle CPU
 # cores: measured ~16 s (cnn) and ~35 s (transformer) per epoch, so ~16 and ~18 min;
@@ -38,21 +50,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m n2m_drake.policies.train",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
-    parser.add_argument("--task", help="task name; must match the demo manifest")
+    parser.add_argument(
+        "--task", choices=task_names(), help="task name; must match the demo manifest"
+    )
     parser.add_argument("--policy", default="cnn", choices=sorted(POLICIES))
     parser.add_argument("--demos", help="demo directory (manifest.json + episode_*.npz)")
     parser.add_argument("--output_dir", default="outputs", help="root of run directories")
-    parser.add_argument("--epochs", type=int, help=f"epochs (default per policy: {DEFAULT_EPOCHS})")
+    parser.add_argument(
+        "--epochs", type=positive_int, help=f"epochs (default per policy: {DEFAULT_EPOCHS})"
+    )
     parser.add_argument(
         "--max_minutes", type=float, default=30.0,
         help="stop cleanly after this much training time (<= 0: no limit)",
     )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--batch_size", type=int)
-    parser.add_argument("--lr", type=float, help="default per policy (registry)")
-    parser.add_argument("--image_size", type=int, help="policy input size in px")
+    parser.add_argument("--batch_size", type=positive_int)
+    parser.add_argument("--lr", type=positive_float, help="default per policy (registry)")
+    parser.add_argument("--image_size", type=positive_int, help="policy input size in px")
     parser.add_argument(
         "--policy_text", default="{}",
         help='JSON overrides of the policy config, e.g. \'{"head": "flatten"}\'',
@@ -61,8 +77,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--execution", choices=("ensemble", "receding"), default="ensemble",
         help="how chunks become actions at rollout (chunked policies)",
     )  # fmt: skip
-    parser.add_argument("--color_jitter", type=float, help="colour jitter amplitude (0: off)")
-    parser.add_argument("--num_threads", type=int, help="torch CPU threads")
+    parser.add_argument(
+        "--color_jitter", type=nonneg_float, help="colour jitter amplitude (0: off)"
+    )
+    parser.add_argument("--num_threads", type=positive_int, help="torch CPU threads")
     parser.add_argument("--strict", action="store_true", help="a corrupt episode is an error")
     parser.add_argument("--debug", action="store_true", help="tiny run, finishes in seconds")
     parser.add_argument("--no_progress", action="store_true", help="no progress bar")
@@ -81,6 +99,8 @@ def main(argv: list[str] | None = None) -> Path:
     progress = not args.no_progress
     if args.resume is not None:
         run_dir = args.resume
+        if not (run_dir / CONFIG).is_file():
+            raise UserError(f"--resume: {run_dir} has no {CONFIG} (is it a policies.train run?)")
         stored = json.loads((run_dir / CONFIG).read_text())
         task, name, demos = stored["task"], stored["policy"], stored["demos"]
         policy_config = make_config(name, stored["policy_config"])
@@ -91,10 +111,15 @@ def main(argv: list[str] | None = None) -> Path:
         )  # fmt: skip
     else:
         task, name, demos = args.task, args.policy, args.demos
-        overrides = json.loads(args.policy_text)
+        check_output_dir(args.output_dir)
+        read_manifest(demos)  # a missing or corrupt demo directory, before any work
+        overrides = parse_json_object(args.policy_text, "--policy_text")
         if args.image_size is not None:
             overrides["image_size"] = args.image_size
-        policy_config = make_config(name, overrides)
+        try:
+            policy_config = make_config(name, overrides)
+        except (TypeError, ValueError) as e:
+            raise UserError(f"--policy_text: {e}") from None
         execution = ExecutionConfig(mode=args.execution)
         fields = {
             "epochs": args.epochs or DEFAULT_EPOCHS.get(name, 50),
@@ -139,4 +164,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_main(main))

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cli import run_main
 from n2m_drake.paths import ARTIFACTS_DIR, OUTPUTS_DIR
 from n2m_drake.predictors.reach_targets import reach_targets
 
@@ -232,4 +233,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from pykdtree.kdtree import KDTree
 
+from n2m_drake.cli import run_main
 from n2m_drake.n2m.data.augment import (
     AugmentConfig,
     sample_viewpoints,
@@ -192,4 +193,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

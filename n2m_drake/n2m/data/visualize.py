@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.cli import run_main
 from n2m_drake.n2m.data.augment import (
     KEPT,
     STATUS_NAMES,
@@ -190,4 +191,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))
