@@ -103,3 +103,16 @@ def scene_factory():
 @pytest.fixture
 def rollout_factory():
     return write_rollouts
+
+
+@pytest.fixture
+def tiny_n2m_checkpoint(tmp_path):
+    """An untrained N2M checkpoint (PointNet encoder, a few kB) for task pick."""
+    from n2m_drake.n2m.encoders import PointNetConfig
+    from n2m_drake.n2m.gmm import GMMHeadConfig
+    from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
+
+    config = ModelConfig(
+        PointNetConfig(num_points=256, dims=(32, 64)), GMMHeadConfig(hidden_dims=(64,))
+    )
+    return save_checkpoint(tmp_path / "n2m.pt", build_model(config), config, {"task": "pick"})

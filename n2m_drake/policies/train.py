@@ -112,8 +112,8 @@ def main(argv: list[str] | None = None) -> Path:
     else:
         task, name, demos = args.task, args.policy, args.demos
         check_output_dir(args.output_dir)
-        read_manifest(demos)  # a missing or corrupt demo directory, before any work
         overrides = parse_json_object(args.policy_text, "--policy_text")
+        read_manifest(demos)  # a missing or corrupt demo directory, before any work
         if args.image_size is not None:
             overrides["image_size"] = args.image_size
         try:

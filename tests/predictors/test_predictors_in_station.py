@@ -27,18 +27,6 @@ def _fake_demos(root):
     return root
 
 
-def _tiny_n2m_checkpoint(path):
-    from n2m_drake.n2m.encoders import PointNetConfig
-    from n2m_drake.n2m.gmm import GMMHeadConfig
-    from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
-
-    config = ModelConfig(
-        PointNetConfig(num_points=256, dims=(32, 64)), GMMHeadConfig(hidden_dims=(64,))
-    )
-    save_checkpoint(path, build_model(config), config, {"task": "pick"})
-    return path
-
-
 @pytest.mark.parametrize(
     "tag",
     [
@@ -50,9 +38,9 @@ def _tiny_n2m_checkpoint(path):
         "!N2M {checkpoint: CHECKPOINT}",
     ],
 )
-def test_tag_builds_in_station_and_predicts_in_region(tag, tmp_path):
+def test_tag_builds_in_station_and_predicts_in_region(tag, tmp_path, tiny_n2m_checkpoint):
     tag = tag.replace("DEMOS", str(_fake_demos(tmp_path / "demos")))
-    tag = tag.replace("CHECKPOINT", str(_tiny_n2m_checkpoint(tmp_path / "n2m.pt")))
+    tag = tag.replace("CHECKPOINT", str(tiny_n2m_checkpoint))
     # Render the head camera on demand so the cloud exists at t = 0.
     scenario = load_scenario(
         filename="diagrams/pick.yaml",
