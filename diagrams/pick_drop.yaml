@@ -30,6 +30,15 @@ randomization:
 - {model: table, x_m: [-0.5, 0.5], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
 - {model: chip_box, x_m: [-0.05, 0.25], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
 - {model: trash_bin, x_m: [-0.5, 0.5], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
-# The pick stage's base pose comes from N2M (the shipped checkpoint, trained on the pick CNN
-# policy's own rollouts); swap the tag for a baseline, e.g. `!Reachability {mode: best}`.
-predictor: !N2M {checkpoint: artifacts/checkpoints/pick.pt}
+# Each stage names its predictor (an N2M checkpoint must be trained for that stage's task)
+# and its policy (empty: artifacts/policies/<task>/cnn.pt). Swap every stage's predictor at
+# once with `run_sequence --predictor '!Reachability {mode: best}'`.
+sequence:
+  stages:
+  - task: pick
+    predictor: !N2M {checkpoint: artifacts/checkpoints/pick.pt}
+  - task: drop
+    predictor: !N2M {checkpoint: artifacts/checkpoints/drop.pt}
+  # The robot starts anywhere on the far side of the 3 x 5 m layout.
+  start_area_m: [-2.2, -1.0, -1.5, 1.5]
+planner: {algorithm: RRTConnect, drive: holonomic}

@@ -1,49 +1,50 @@
 """The full job: ``python -m n2m_drake.run_sequence --task pick_drop``.
 
-Until the navigate → reposition → manipulate sequencer (with the OMPL base planner) lands,
-this runs the *reposition* step of the sequence's first stage with the scenario's predictor
-(``diagrams/pick_drop.yaml`` ships ``!N2M`` with the pick checkpoint):
+Builds the sequence Diagram of ``diagrams/<task>.yaml`` (`sequence.builder.build_sequence`:
+station + one predictor per stage + OMPL base planner + the stages' learned policies + the
+Sequencer) and runs trials of it: per stage, NAVIGATE to a navigation end pose in the stage's
+task area → PERCEIVE → PREDICT (the stage's predictor) → REPOSITION → MANIPULATE (the stage's
+policy) → next stage, DONE or FAILED. pick_drop places the table and the bin in a 3 × 5 m
+layout (seeded), the box on the table, the robot at a random start.
 
-1. build the station from ``diagrams/<task>.yaml`` (seeded scene randomization);
-2. stand the base at a navigation end pose: a seeded draw from the pick stage's task area
-   (design §3: 2 × 2 m, ±30° around the pick reference pose) with the box in view and the
-   footprint free;
-3. evaluate the station's ``predictor.prediction`` port (N2M reads the head camera's cloud
-   and the base pose) and command the base to ``predictor.target_pose``;
-4. simulate while the base drives there (straight-line set-point governor; the planner
-   replaces it), and write the run directory: ``scenario.yaml``, ``metrics.json`` (navigation
-   pose, predicted pose, mixture, timings, the base's final pose), ``cloud.npz`` (the view the
-   predictor saw) and optionally ``meshcat.html``.
-
-``metrics.json`` also holds the distance of the predicted pose to the pick reference pose (a
-ground-truth diagnostic, never an input).
+Writes a run directory ``<output_dir>/<date>/<time>_<task>_<predictor>_s<seed>/``: the
+resolved ``scenario.yaml``, ``metrics.json`` (per trial, per stage: outcome, the mode that
+failed and why, times, poses, plans, robot–scene contacts while the base moved),
+``sankey.png`` (stage outcomes over the trials) and, with ``--meshcat_html``, a
+self-contained ``meshcat.html`` of the first trial. Trial i uses seed ``--seed`` + i.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import Meshcat
-from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
+from tqdm import tqdm
 
+from n2m_drake.cli import UserError, check_output_dir, positive_int, run_main
 from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
-from n2m_drake.scenario import TASKS, load_scenario
-from n2m_drake.simulate import write_run_dir
-from n2m_drake.station import build_station
-
-FIRST_STAGE = {"pick_drop": "pick"}
+from n2m_drake.policies.trials import worker_init
+from n2m_drake.pool import run_pool
+from n2m_drake.runs import make_run_dir, write_atomic, write_json
+from n2m_drake.scenario import TASKS, load_scenario, scenario_to_yaml
+from n2m_drake.scenario import validate_scenario as validate
+from n2m_drake.sequence.builder import check_stages, stage_label
+from n2m_drake.sequence.config import resolved_stages
+from n2m_drake.sequence.run import run_trial
+from n2m_drake.sequence.sankey import plot_sankey
+from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
 
 
 def navigation_end_pose(station, context, task, seed: int) -> np.ndarray:
     """A seeded task-area pose around the stage's reference, target in view, footprint free
-    (checked against the stitched cloud captured at the reference pose)."""
-    from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
-
+    (checked against the stitched cloud captured at the reference pose). Used by
+    ``experiments.reposition``, which stands the base there without planning."""
     (reference,) = task.reference_poses(station, context)[:1]
     p_target = task.target_position(station, context)
     scratch = context.Clone()
@@ -59,111 +60,126 @@ def navigation_end_pose(station, context, task, seed: int) -> np.ndarray:
     return sample_region(TASK_AREA, reference, rng, 1, p_WTarget=p_target, accept=accept)[0]
 
 
-def run(scenario, *, duration_s: float, output_dir: Path | None, meshcat_html: bool) -> dict:
-    """Steps 1–4 of the module docstring; returns the metrics (and writes the run dir)."""
-    from n2m_drake.tasks import make_task
+def apply_predictor(scenario, tag: str) -> None:
+    """Sets every stage's predictor to the YAML tag ``tag`` (e.g. ``!Reachability {mode:
+    best}``), parsed and validated like a scenario field."""
+    predictor = load_scenario(data=f"{{predictor: {tag}}}").predictor
+    if scenario.sequence.stages:
+        for stage in scenario.sequence.stages:
+            stage.predictor = copy.deepcopy(predictor)
+    else:
+        scenario.predictor = predictor
+    validate(scenario)
 
-    stage = make_task(FIRST_STAGE.get(scenario.task, scenario.task))
-    # Render the head camera on demand: the predictor reads its view at the navigation pose.
-    scenario.head_camera.fps = 0.0
-    t0 = time.perf_counter()
-    meshcat = Meshcat() if meshcat_html else None
-    station = build_station(scenario, meshcat=meshcat)
-    builder = DiagramBuilder()
-    station_system = builder.AddSystem(station.diagram)
-    diagram = builder.Build()
-    simulator = Simulator(diagram)
-    context = simulator.get_mutable_context()
-    sub = station_system.GetMyMutableContextFromRoot(context)
-    nav = navigation_end_pose(station, context, stage, scenario.seed)
-    station.set_base_pose(context, nav)
-    p_target = stage.target_position(station, context)
-    references = stage.reference_poses(station, context)
-    station_system.GetInputPort("predictor.target_hint").FixValue(sub, p_target)
-    station_system.GetInputPort("predictor.reference_pose_cheat").FixValue(
-        sub, references.reshape(-1)
-    )
-    t_predict = time.perf_counter()
-    prediction = station_system.GetOutputPort("predictor.prediction").Eval(sub)
-    target_pose = np.array(station_system.GetOutputPort("predictor.target_pose").Eval(sub))
-    predict_s = time.perf_counter() - t_predict
-    cloud = station.capture_cloud(context)
-    station_system.GetInputPort("base.pose_command").FixValue(sub, target_pose)
-    simulator.Initialize()
-    if meshcat is not None:
-        station.visualizer.StartRecording(False)
-    t1 = time.perf_counter()
-    simulator.AdvanceTo(duration_s)
-    wall_s = time.perf_counter() - t1
-    final = station.base_pose(context)
-    d_ref = np.linalg.norm(references[:, :2] - target_pose[:2], axis=1)
-    diagnostics = prediction.diagnostics
-    metrics = {
-        "task": scenario.task,
-        "stage": stage.name,
-        "seed": scenario.seed,
-        "predictor": type(scenario.predictor).__name__,
-        "navigation_pose": nav.tolist(),
-        "predicted_pose": target_pose.tolist(),
-        "collision_free": bool(prediction.collision_free),
-        "candidates_tried": int(prediction.candidates_tried),
-        "predict_s": predict_s,
-        "timing_ms": diagnostics.get("timing_ms"),
-        "mixture_weights": np.asarray(diagnostics["weights"]).tolist()
-        if "weights" in diagnostics
-        else None,
-        "predicted_to_reference_m": float(d_ref.min()),
-        "base_pose_final": [float(v) for v in final],
-        "base_error_m": float(np.linalg.norm(np.asarray(final[:2]) - target_pose[:2])),
-        "sim_time_s": float(context.get_time()),
-        "wall_time_s": wall_s,
-        "total_time_s": time.perf_counter() - t0,
-        "scene_offsets": station.scene_offsets,
-    }
-    if output_dir is not None:
-        run_dir = write_run_dir(output_dir, "sequence", scenario, station, cloud, metrics, meshcat)
-        metrics["run_dir"] = str(run_dir)
-    return metrics
+
+def _trial(args: tuple[str, int, bool]) -> tuple[dict, str | None]:
+    """One trial from a resolved scenario's YAML (what crosses the process boundary)."""
+    scenario_yaml, seed, with_meshcat = args
+    scenario = load_scenario(data=scenario_yaml)
+    scenario.seed = seed
+    meshcat = Meshcat() if with_meshcat else None
+    metrics = run_trial(scenario, meshcat=meshcat)
+    return metrics, (meshcat.StaticHtml() if meshcat is not None else None)
+
+
+def summarize(trials: list[dict]) -> dict:
+    """Per stage: trials that reached it, successes, failures by mode and reason."""
+    summary = {"trials": len(trials), "successes": sum(t["success"] for t in trials)}
+    stages = []
+    for k, name in enumerate(r["stage"] for r in trials[0]["stages"]):
+        records = [t["stages"][k] for t in trials]
+        reached = [r for r in records if r["outcome"] != "not_reached"]
+        stages.append(
+            {
+                "stage": name,
+                "predictor": records[0]["predictor"],
+                "reached": len(reached),
+                "successes": sum(r["outcome"] == "success" for r in reached),
+                "failed_in": dict(Counter(r["failed_in"] for r in reached if r["failed_in"])),
+                "reasons": dict(Counter(r["reason"] for r in reached if r["reason"])),
+                "base_motion_contacts": sum(r["base_motion_contacts"] for r in reached),
+                "base_motion_checks": sum(r["base_motion_checks"] for r in reached),
+            }
+        )
+    summary["stages"] = stages
+    return summary
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m n2m_drake.run_sequence", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m n2m_drake.run_sequence",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--task", choices=TASKS, default="pick_drop")
     parser.add_argument(
         "--scenario_file", type=Path, default=None, help="defaults to diagrams/<task>.yaml"
     )
     parser.add_argument("--scenario_text", default=None, help="YAML overrides")
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--duration", type=float, default=6.0, help="simulated seconds")
+    parser.add_argument(
+        "--predictor", default=None, help="predictor tag for every stage, e.g. '!Heuristic {}'"
+    )
+    parser.add_argument("--seed", type=int, default=None, help="seed of the first trial")
+    parser.add_argument("--trials", type=positive_int, default=1)
+    parser.add_argument("--workers", type=positive_int, default=1, help="worker processes")
     parser.add_argument("--output_dir", type=Path, default=Path("outputs"))
-    parser.add_argument("--meshcat_html", action="store_true")
+    parser.add_argument(
+        "--meshcat_html", action="store_true", help="write meshcat.html of the first trial"
+    )
     args = parser.parse_args(argv)
-
+    check_output_dir(args.output_dir)
+    # ScenarioError (a UserError) names the field; run_main prints it as one line.
     scenario = load_scenario(
-        filename=args.scenario_file or DIAGRAMS_DIR / f"{args.task}.yaml", data=args.scenario_text
+        filename=args.scenario_file or DIAGRAMS_DIR / f"{args.task}.yaml",
+        data=args.scenario_text,
     )
     if scenario.task != args.task:
-        parser.error(f"scenario is for task {scenario.task!r}, not {args.task!r}")
+        raise UserError(f"--scenario_file is for task {scenario.task!r}, not {args.task!r}")
     if args.seed is not None:
         scenario.seed = args.seed
-    m = run(
-        scenario,
-        duration_s=args.duration,
-        output_dir=args.output_dir,
-        meshcat_html=args.meshcat_html,
+    if args.predictor is not None:
+        apply_predictor(scenario, args.predictor)
+    check_stages(scenario)  # before any worker starts
+    labels = [stage_label(s.predictor) for s in resolved_stages(scenario)]
+    label = "+".join(dict.fromkeys(labels))
+    run_dir = make_run_dir(args.output_dir, scenario.task, label, scenario.seed)
+    write_atomic(run_dir / "scenario.yaml", scenario_to_yaml(scenario))
+    t0 = time.perf_counter()
+    trials = []
+    text = scenario_to_yaml(scenario)
+    jobs = iter(
+        [(text, scenario.seed + i, args.meshcat_html and i == 0) for i in range(args.trials)]
     )
-    nav, pose = np.round(m["navigation_pose"], 3), np.round(m["predicted_pose"], 3)
-    print(
-        f"[{m['task']}/{m['stage']}] {m['predictor']}: navigation end {nav.tolist()} -> "
-        f"{pose.tolist()} (collision-free: {m['collision_free']}, "
-        f"{1e3 * m['predict_s']:.0f} ms, {m['predicted_to_reference_m']:.2f} m from the "
-        f"reference); base reached {np.round(m['base_pose_final'], 3).tolist()} "
-        f"(error {m['base_error_m']:.3f} m) in {m['sim_time_s']:.1f} s simulated"
-    )
-    if "run_dir" in m:
-        print(f"run directory: {m['run_dir']}")
+    progress = tqdm(total=args.trials, desc=f"{scenario.task} {label}", unit="trial")
+
+    def on_result(job, result):
+        metrics, html = result
+        trials.append(metrics)
+        if html is not None:
+            write_atomic(run_dir / "meshcat.html", html)
+        progress.update()
+
+    try:
+        run_pool(_trial, lambda _: next(jobs, None), on_result, workers=args.workers,
+                 initializer=worker_init)  # fmt: skip
+    finally:
+        progress.close()
+    trials.sort(key=lambda m: m["seed"])
+    summary = summarize(trials)
+    summary["wall_time_s"] = time.perf_counter() - t0
+    write_json(run_dir / "metrics.json", {"summary": summary, "trials": trials})
+    plot_sankey(trials, run_dir / "sankey.png", title=f"{scenario.task}, {label}")
+    print(f"[{scenario.task}] {label}: {summary['successes']}/{summary['trials']} trials done")
+    for s in summary["stages"]:
+        failed = ", ".join(f"{k} {v}" for k, v in s["reasons"].items()) or "none"
+        print(
+            f"  {s['stage']:<12} {s['predictor']:<12} {s['successes']}/{s['reached']} succeeded"
+            f" (failures: {failed}; robot-scene contacts while the base moved: "
+            f"{s['base_motion_contacts']} in {s['base_motion_checks']} checks)"
+        )
+    print(f"run directory: {run_dir}  ({summary['wall_time_s']:.0f} s)")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

@@ -5,6 +5,11 @@ Build order follows Drake's ``hardware_sim``: plant → robot → scene directiv
 ports. The returned :class:`Station` keeps handles to the plant and the
 subsystems so that experiments can set states without rewiring anything.
 
+The station is the robot and its sensors, nothing that decides: predictors, the base
+planner, policies and the sequencer are composed around it by
+``n2m_drake.sequence.builder.build_sequence`` (imports run one way: station → tasks →
+policies → predictors / planning → sequence).
+
 Exported ports (stable across tasks and predictors):
 
 ==============================  ====  =========================================
@@ -26,10 +31,6 @@ port                            dir   value
 ``head_camera.point_cloud``     out   PointCloud (world frame, XYZ + RGB,
                                       robot pixels removed)
 ``policy_camera.rgb_image``     out   ImageRgba8U of the policies' camera (96×96)
-``predictor.target_hint``       in    target position (for baselines that need it)
-``predictor.reference_pose_cheat`` in reference pose(s) (Oracle only; ground truth)
-``predictor.target_pose``       out   [x, y, θ] chosen by ``scenario.predictor``
-``predictor.prediction``        out   PosePrediction with diagnostics
 ``plant.state``                 out   full plant state
 ``plant.body_poses``            out   ground-truth body poses (cheat)
 ``plant.contact_results``       out   ContactResults
@@ -70,9 +71,6 @@ from n2m_drake.perception.cameras import add_rgbd_sensor, robot_render_labels
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
 from n2m_drake.perception.stitch import capture_yaws, stitch
-from n2m_drake.predictors import make_predictor
-from n2m_drake.predictors.config import MobiPi, Reachability
-from n2m_drake.predictors.system import PredictorSystem
 from n2m_drake.scenario import PoseRandomization, Scenario
 
 BASE_INSTANCE = "mobile_base"
@@ -99,7 +97,6 @@ class Station:
     camera: RgbdSensor
     policy_camera: RgbdSensor
     point_cloud_system: PointCloudSystem
-    predictor_system: PredictorSystem
     intrinsics: CameraIntrinsics
     X_BC: RigidTransform  # depth camera in the camera body frame
     scene_offsets: dict[str, list[float]] = field(default_factory=dict)
@@ -365,20 +362,6 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
     ):
         builder.Connect(sampled.GetOutputPort(src), cloud_system.GetInputPort(dst))
 
-    # Base-pose predictor chosen by the scenario's tag; it reads the head camera's
-    # cloud and the base pose. The predictor object is attached after Build
-    # (some need the built station, e.g. Mobi-π's renderer).
-    predictor_system = builder.AddNamedSystem(
-        "predictor", PredictorSystem(None, num_references=_num_modes(scenario.task))
-    )
-    builder.Connect(
-        cloud_system.GetOutputPort("point_cloud"), predictor_system.GetInputPort("point_cloud")
-    )
-    builder.Connect(
-        base_controller.GetOutputPort("pose_measured"),
-        predictor_system.GetInputPort("base.pose_measured"),
-    )
-
     visualizer = None
     if meshcat is not None:
         visualizer = MeshcatVisualizer.AddToBuilder(
@@ -390,13 +373,6 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
         (base_controller.GetInputPort("pose_command"), "base.pose_command"),
         (arm_controller.GetInputPort("arm.position_command"), "arm.position_command"),
         (arm_controller.GetInputPort("gripper.position_command"), "gripper.position_command"),
-    ]
-    exports += [
-        (predictor_system.GetInputPort("target_hint"), "predictor.target_hint"),
-        (
-            predictor_system.GetInputPort("reference_pose_cheat"),
-            "predictor.reference_pose_cheat",
-        ),
     ]
     for port, name in exports:
         builder.ExportInput(port, name)
@@ -412,8 +388,6 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
         (sampled, "body_pose_in_world", f"{config.name}.X_WB"),
         (cloud_system, "point_cloud", f"{config.name}.point_cloud"),
         (policy_source, "color_image", f"{scenario.policy_camera.name}.rgb_image"),
-        (predictor_system, "target_pose", "predictor.target_pose"),
-        (predictor_system, "prediction", "predictor.prediction"),
     ):
         builder.ExportOutput(system.GetOutputPort(port_name), name)
     builder.ExportOutput(plant.get_state_output_port(), "plant.state")
@@ -440,34 +414,8 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
         scene_offsets=offsets,
         meshcat=meshcat,
         visualizer=visualizer,
-        predictor_system=predictor_system,
     )
-    predictor_system.predictor = _make_station_predictor(scenario, station)
     return station
-
-
-def _num_modes(task_name: str) -> int:
-    """Reference poses of the task (1 for tasks without a module, e.g. pick_drop)."""
-    from n2m_drake.tasks import make_task
-
-    try:
-        return make_task(task_name).num_modes
-    except ValueError:
-        return 1
-
-
-def _make_station_predictor(scenario: Scenario, station: Station):
-    """The predictor for ``scenario.predictor``, given what it needs from the station."""
-    config = scenario.predictor
-    if isinstance(config, MobiPi):
-        from n2m_drake.predictors.mobipi import make_station_renderer
-
-        renderer = make_station_renderer(station, station.diagram.CreateDefaultContext())
-        return make_predictor(config, task=scenario.task, renderer=renderer)
-    if isinstance(config, Reachability):
-        context = station.diagram.CreateDefaultContext() if config.cross_check else None
-        return make_predictor(config, task=scenario.task, station=station, context=context)
-    return make_predictor(config, task=scenario.task)
 
 
 def main(argv=None) -> int:

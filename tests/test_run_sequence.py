@@ -1,22 +1,33 @@
-"""run_sequence (the demo job): the scenario's predictor repositions the base at the pick stage."""
+"""run_sequence end to end on a tiny budget: one pick_drop trial writes a valid run directory."""
 
 import json
 
-import numpy as np
-
 from n2m_drake import run_sequence
 
+STAGE_KEYS = {"stage", "predictor", "outcome", "failed_in", "reason", "times_s", "wall_s",
+              "navigation_pose", "predicted_pose", "plans", "base_motion_contacts"}  # fmt: skip
 
-def test_run_sequence_repositions_with_the_scenario_predictor(tmp_path):
-    # The Oracle (ground truth) makes the expected pose known: the pick reference pose.
-    argv = ["--task", "pick_drop", "--seed", "2", "--duration", "4", "--output_dir",
-            str(tmp_path), "--scenario_text", "{predictor: !Oracle {}}"]  # fmt: skip
+
+def test_pick_drop_trial_writes_metrics_and_sankey(tmp_path):
+    # Stay: no repositioning; the pick policy gets 0.5 s (a debug budget), so the trial is short
+    # whatever the policy does.
+    argv = ["--task", "pick_drop", "--seed", "1", "--trials", "1", "--predictor", "!Stay {}",
+            "--scenario_text", "{sequence: {manipulate_timeout_s: 0.5}}",
+            "--output_dir", str(tmp_path)]  # fmt: skip
     assert run_sequence.main(argv) == 0
-    (run_dir,) = tmp_path.glob("*/*_pick_drop_sequence_s2")
-    m = json.loads((run_dir / "metrics.json").read_text())
-    assert m["stage"] == "pick" and m["predictor"] == "Oracle" and m["collision_free"]
-    assert m["predicted_to_reference_m"] < 1e-9
-    nav, pose = np.array(m["navigation_pose"]), np.array(m["predicted_pose"])
-    assert np.linalg.norm(nav[:2] - pose[:2]) > 0.05  # it did move
-    assert m["base_error_m"] < 0.02  # and the base got there
-    assert (run_dir / "cloud.npz").is_file() and (run_dir / "scenario.yaml").is_file()
+    (run_dir,) = tmp_path.glob("*/*_pick_drop_Stay_s1")
+    assert (run_dir / "scenario.yaml").is_file() and (run_dir / "sankey.png").stat().st_size
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    (trial,) = metrics["trials"]
+    assert trial["seed"] == 1 and [r["stage"] for r in trial["stages"]] == ["pick", "drop"]
+    pick, drop = trial["stages"]
+    assert STAGE_KEYS <= set(pick)
+    # The base navigated (a plan, a pose in the task area) without touching the scene.
+    assert pick["plans"][0]["success"] and pick["navigation_pose"] is not None
+    assert pick["base_motion_checks"] > 0 and pick["base_motion_contacts"] == 0
+    assert pick["times_s"]["navigate"] > 0
+    if pick["outcome"] == "failed":
+        assert pick["failed_in"] == "manipulate" and pick["reason"]
+        assert drop["outcome"] == "not_reached" and not trial["success"]
+    summary = metrics["summary"]
+    assert summary["trials"] == 1 and summary["stages"][0]["reached"] == 1

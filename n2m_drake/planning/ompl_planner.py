@@ -216,6 +216,10 @@ class BasePlanner:
                 return PlanResult(
                     False, f"{name}_in_collision", plan_time_s=time.perf_counter() - t0, **common
                 )
+        turn = abs(math.remainder(goal[2] - start[2], 2.0 * math.pi))
+        if np.hypot(*(goal[:2] - start[:2])) < 1e-6 and turn < 1e-6:
+            path = np.stack([start, goal])
+            return PlanResult(True, None, path, time.perf_counter() - t0, raw_states=2, **common)
         path, raw, simplify_s, status = self._solve(checker, start, goal, timeout_s)
         elapsed = time.perf_counter() - t0
         if path is None:

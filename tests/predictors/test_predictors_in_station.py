@@ -1,11 +1,12 @@
-"""Every predictor tag builds in the station and outputs a pose inside its region."""
+"""Every predictor tag builds in the sequence beside the station and outputs a pose inside
+its region."""
 
 import numpy as np
 import pytest
 
 from n2m_drake.policies.demos import DemoWriter, Episode
 from n2m_drake.scenario import load_scenario
-from n2m_drake.station import build_station
+from n2m_drake.sequence.builder import build_sequence
 from n2m_drake.tasks import make_task
 
 
@@ -46,16 +47,17 @@ def test_tag_builds_in_station_and_predicts_in_region(tag, tmp_path, tiny_n2m_ch
         filename="diagrams/pick.yaml",
         data=f"{{seed: 3, head_camera: {{fps: 0}}, predictor: {tag}}}",
     )
-    station = build_station(scenario)
+    # The predictor as `build_sequence` wires it: the station's cloud and base pose in, the
+    # target hint and reference poses from the sequencer (ground truth of this context).
+    sequence = build_sequence(scenario)
+    station, (system,) = sequence.station, sequence.predictor_systems
     task = make_task("pick")
-    context = station.diagram.CreateDefaultContext()
+    context = sequence.diagram.CreateDefaultContext()
     p_target = task.target_position(station, context)
     (X_WRef,) = task.reference_poses(station, context)
-    station_context = station.diagram.GetMyContextFromRoot(context)
-    station.diagram.GetInputPort("predictor.target_hint").FixValue(station_context, p_target)
-    station.diagram.GetInputPort("predictor.reference_pose_cheat").FixValue(station_context, X_WRef)
-    pose = station.diagram.GetOutputPort("predictor.target_pose").Eval(station_context)
-    prediction = station.diagram.GetOutputPort("predictor.prediction").Eval(station_context)
+    system_context = system.GetMyContextFromRoot(context)
+    pose = system.GetOutputPort("target_pose").Eval(system_context)
+    prediction = system.GetOutputPort("prediction").Eval(system_context)
     name = tag.split()[0][1:]
     d = np.linalg.norm(pose[:2] - p_target[:2])
     if name == "Stay":

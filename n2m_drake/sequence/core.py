@@ -1,0 +1,143 @@
+"""Plain-Python pieces of the sequencer: its modes, the map it plans in, navigation end poses,
+scene-change detection and robot–scene contacts (unit-testable without a Diagram)."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from n2m_drake.perception.cloud import PointCloudXYZRGB
+from n2m_drake.perception.occupancy import OccupancyGrid
+from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
+
+
+class Mode(enum.IntEnum):
+    """The sequencer's discrete mode (design §7)."""
+
+    NAVIGATE = 0
+    PERCEIVE = 1
+    PREDICT = 2
+    REPOSITION = 3
+    MANIPULATE = 4
+    DONE = 5
+    FAILED = 6
+
+
+TERMINAL = (Mode.DONE, Mode.FAILED)
+
+
+@dataclass
+class StageRecord:
+    """What happened in one stage (JSON-ready through `to_dict`).
+
+    ``outcome`` is ``success``, ``failed`` or ``not_reached`` (an earlier stage failed);
+    ``failed_in`` names the mode that failed, ``reason`` why. ``times_s`` holds the simulated
+    seconds spent per mode, ``wall_s`` the wall seconds of perception, prediction and
+    planning calls.
+    """
+
+    stage: str
+    predictor: str
+    outcome: str = "not_reached"
+    failed_in: str | None = None
+    reason: str | None = None
+    times_s: dict = field(default_factory=dict)
+    wall_s: dict = field(default_factory=dict)
+    navigation_pose: list | None = None
+    predicted_pose: list | None = None
+    base_error_m: float | None = None
+    plans: list = field(default_factory=list)
+    predictions: int = 0
+    base_motion_checks: int = 0
+    base_motion_contacts: int = 0
+    first_contact: str | None = None
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class SceneMap:
+    """The occupancy grid the base plans in: the union of the clouds captured so far.
+
+    A captured cloud may carry the held object (it rides with the gripper, the robot's own
+    pixels are already masked): points within `held_radius_m` of the gripper position given
+    with the cloud are dropped. Each `add` bumps `version`.
+    """
+
+    def __init__(self, resolution_m: float = 0.02, held_radius_m: float = 0.2):
+        self.resolution_m = resolution_m
+        self.held_radius_m = held_radius_m
+        self._xyz: list[np.ndarray] = []
+        self.version = 0
+        self._grid: OccupancyGrid | None = None
+
+    def add(self, cloud: PointCloudXYZRGB, p_W_gripper: np.ndarray | None = None) -> None:
+        xyz = np.asarray(cloud.xyz, dtype=np.float32).reshape(-1, 3)
+        xyz = xyz[np.isfinite(xyz).all(axis=1)]
+        if p_W_gripper is not None:
+            far = np.linalg.norm(xyz - np.asarray(p_W_gripper, np.float32), axis=1)
+            xyz = xyz[far > self.held_radius_m]
+        self._xyz.append(xyz)
+        self._grid = None
+        self.version += 1
+
+    @property
+    def grid(self) -> OccupancyGrid:
+        if self._grid is None:
+            xyz = np.concatenate(self._xyz) if self._xyz else np.zeros((0, 3), np.float32)
+            self._grid = OccupancyGrid.from_cloud(xyz, resolution_m=self.resolution_m)
+        return self._grid
+
+
+def sample_navigation_pose(
+    X_WRef: np.ndarray, p_WTarget: np.ndarray, checker, rng: np.random.Generator
+) -> np.ndarray | None:
+    """A navigation end pose: uniform in the stage's task area (design §3: 2 × 2 m, ±30°
+    around the reference pose), the target in view, the footprint free in `checker`; None
+    when the area holds none."""
+    in_view = target_in_view(p_WTarget)
+
+    def accept(poses):
+        return in_view(poses) & checker.are_free(poses)
+
+    try:
+        return sample_region(TASK_AREA, X_WRef, rng, 1, p_WTarget=p_WTarget, accept=accept)[0]
+    except RuntimeError:
+        return None
+
+
+def occupied_cells_near(
+    cloud: PointCloudXYZRGB, p_W: np.ndarray, radius_m: float, resolution_m: float = 0.02
+) -> set[tuple[int, int]]:
+    """The occupied 2 cm cells (world lattice, points 5 cm – 2 m high) within `radius_m`
+    of p_W in xy."""
+    xyz = np.asarray(cloud.xyz).reshape(-1, 3)
+    keep = np.isfinite(xyz).all(axis=1) & (xyz[:, 2] >= 0.05) & (xyz[:, 2] <= 2.0)
+    xyz = xyz[keep]
+    xyz = xyz[np.hypot(xyz[:, 0] - p_W[0], xyz[:, 1] - p_W[1]) <= radius_m]
+    ij = np.floor(xyz[:, :2] / resolution_m).astype(np.int64)
+    return set(map(tuple, np.unique(ij, axis=0)))
+
+
+def scene_change(before: set, after: set) -> float:
+    """Fraction of the occupied cells (union) that differ between two views; 0 for two
+    empty views."""
+    union = before | after
+    return len(before ^ after) / len(union) if union else 0.0
+
+
+def robot_scene_contact(contact_results, plant, robot_bodies: set, allowed: set) -> str | None:
+    """Names the first point contact between a robot body not in `allowed` (body indices)
+    and a body outside the robot, from the simulator's ContactResults; None if none."""
+    for i in range(contact_results.num_point_pair_contacts()):
+        info = contact_results.point_pair_contact_info(i)
+        a, b = int(info.bodyA_index()), int(info.bodyB_index())
+        for robot_body, other in ((a, b), (b, a)):
+            if robot_body in robot_bodies and robot_body not in allowed:
+                if other not in robot_bodies:
+                    names = [plant.get_body(info.bodyA_index()).name(),
+                             plant.get_body(info.bodyB_index()).name()]  # fmt: skip
+                    return f"{names[0]}-{names[1]}"
+    return None
