@@ -200,6 +200,7 @@ def collect(
             initializer=worker_init,
         )
     except StopSignalError as e:
+        writer.write()  # a manifest (and its parameters) even if nothing had finished
         raise StopSignalError(
             e.signum,
             f"{e}: {len(writer.manifest['rollouts'])} finished rollouts are kept in "
