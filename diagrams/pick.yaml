@@ -28,4 +28,4 @@ randomization:
 - {model: table, x_m: [-0.2, 0.2], y_m: [-0.4, 0.4], yaw_deg: [-30, 30]}
 # A 0.3 x 0.8 m band near the table's front edge (the top frame's +x faces the
 # robot): the reference pose, 0.55 m in front of the box, stays clear of the table.
-- {model: chip_box, x_m: [-0.05, 0.25], y_m: [-0.4, 0.4], yaw_deg: [-30, 30]}
+- {model: chip_box, x_m: [0.0, 0.20], y_m: [-0.4, 0.4], yaw_deg: [-30, 30]}

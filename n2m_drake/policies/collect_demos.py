@@ -7,9 +7,11 @@ Example::
 
 Episode i uses seed ``base_seed * 1_000_000 + i`` (scene randomization and
 execution noise) and starts at reference pose ``i mod K`` offset uniformly by
-±``--pos_noise_m`` and ±``--yaw_noise_deg`` (design §4: RoboCasa-like fixed-pose
-demos). The executed actions carry ``--action_noise_m`` of Gaussian noise per
-step while the recorded labels stay clean. Every episode (success or not) is
+±``--depth_noise_m`` along its heading, ±``--lateral_noise_m`` across it and
+±``--yaw_noise_deg``; all three default to the task's own spread (`Task.demo_spread`, e.g.
+pick ±8 cm / ±12 cm / ±10°: design §4, RoboCasa-like jitter, justified in each task
+module). The executed actions carry ``--action_noise_m`` of Gaussian noise per step while
+the recorded labels stay clean. Every episode (success or not) is
 written atomically with its manifest entry, so a killed run resumes where it
 stopped (``--num`` counts episodes, not successes). See
 ``n2m_drake/policies/demos.py`` for the format.
@@ -33,12 +35,26 @@ from n2m_drake.tasks import make_task, task_names
 START_STREAM = 11
 
 
+def start_spread(
+    task_name: str,
+    depth_noise_m: float | None = None,
+    lateral_noise_m: float | None = None,
+    yaw_noise_deg: float | None = None,
+) -> dict[str, float]:
+    """The demo start spread: the given values, the task's `demo_spread` where None."""
+    given = (depth_noise_m, lateral_noise_m, yaw_noise_deg)
+    names = ("depth_noise_m", "lateral_noise_m", "yaw_noise_deg")
+    spread = make_task(task_name).demo_spread
+    return {n: float(d if v is None else v) for n, v, d in zip(names, given, spread, strict=True)}
+
+
 def demo_trials(
     task_name: str,
     indices,
     *,
     base_seed: int,
-    pos_noise_m: float,
+    depth_noise_m: float,
+    lateral_noise_m: float,
     yaw_noise_deg: float,
     action_noise_m: float,
 ) -> list[TrialSpec]:
@@ -48,7 +64,7 @@ def demo_trials(
     for i in indices:
         seed = base_seed * 1_000_000 + i
         rng = np.random.default_rng([seed, START_STREAM])
-        dx, dy = rng.uniform(-pos_noise_m, pos_noise_m, 2)
+        dx, dy = rng.uniform(-1.0, 1.0, 2) * (depth_noise_m, lateral_noise_m)
         dyaw = np.radians(rng.uniform(-yaw_noise_deg, yaw_noise_deg))
         start = StartPose(offset=(float(dx), float(dy), float(dyaw)), reference=i % task.num_modes)
         trials.append(
@@ -77,16 +93,18 @@ def main(argv=None) -> int:
     parser.add_argument("--output_dir", type=Path, required=True)
     parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--seed", type=int, default=0, help="base seed")
-    parser.add_argument("--pos_noise_m", type=float, default=0.03)
-    parser.add_argument("--yaw_noise_deg", type=float, default=3.0)
+    for name, unit in (("depth", "m"), ("lateral", "m"), ("yaw", "deg")):
+        parser.add_argument(
+            f"--{name}_noise_{unit}", type=float, help="start spread ± (default: the task's)"
+        )
     parser.add_argument("--action_noise_m", type=float, default=0.005)
     args = parser.parse_args(argv)
     check_output_dir(args.output_dir)
+    spread = start_spread(args.task, args.depth_noise_m, args.lateral_noise_m, args.yaw_noise_deg)
 
     params = {
         "base_seed": args.seed,
-        "pos_noise_m": args.pos_noise_m,
-        "yaw_noise_deg": args.yaw_noise_deg,
+        **spread,
         "action_noise_m": args.action_noise_m,
     }
     writer = DemoWriter(args.output_dir, args.task, metadata={"collect": params})

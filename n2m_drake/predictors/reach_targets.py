@@ -187,7 +187,7 @@ def pick_targets(p_WTarget, cloud=None, X_WB_now=None) -> ReachTargets:
     ``GRASP_ABOVE_CENTER_M`` above the centre, fingers across the thin side, i.e. the TCP yaw
     along the box's long axis (from the cloud; else assumed along the approach direction,
     as the scene places it ±30°)."""
-    from n2m_drake.tasks.pick import BOX_BODY, GRASP_ABOVE_CENTER_M, REFERENCE_STANDOFF_M
+    from n2m_drake.tasks.pick import BOX_BODY, GRASP_ABOVE_CENTER_M
 
     p = np.asarray(p_WTarget, dtype=np.float64)
     u = approach_direction(p, X_WB_now)
@@ -205,7 +205,9 @@ def pick_targets(p_WTarget, cloud=None, X_WB_now=None) -> ReachTargets:
         exclusions=(ExclusionBox(p, np.eye(3), np.array([0.10, 0.10, 0.08])),),
         object_bodies=(BOX_BODY,),
         approach_W=u,
-        standoff_m=REFERENCE_STANDOFF_M,
+        # A comfortable reach in front of the box (not the task's reference pose, which
+        # the baseline does not know).
+        standoff_m=0.55,
     )
 
 

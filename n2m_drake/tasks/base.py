@@ -38,6 +38,12 @@ class Task(ABC):
     timeout_s: float = 15.0
     #: Number of preference modes (reference poses), K of the GMM.
     num_modes: int = 1
+    #: Demonstrations start uniformly within ±(depth m, lateral m, yaw deg) of a reference
+    #: pose (depth along its heading, lateral across it), as in practice: RoboCasa jitters
+    #: demo starts ±15 cm along the fixture and ±5 cm in depth. The basin a learned policy
+    #: gets is about this wide (±3 cm / 3° gave ±5 × ±2.5 cm, ~5°: too narrow for any
+    #: predictor). Each task sets and justifies its own.
+    demo_spread: tuple[float, float, float] = (0.08, 0.12, 10.0)
 
     def scenario(self, seed: int, overrides: str | None = None) -> Scenario:
         """The task's scenario with ``seed`` (and optional YAML overrides)."""

@@ -3,9 +3,22 @@
 Scene (``diagrams/pick.yaml``): a table whose front faces the robot, placed in
 the room within ±0.2 × ±0.4 m and ±30° (so only the table and the box locate the
 task, not the walls), and the chip box standing on it, randomized over a
-0.3 × 0.8 m band of the top near the front edge (the reference pose stands
-0.55 m in front of the box, so the band keeps that pose clear of the table)
-with ±30° yaw.
+0.2 × 0.8 m band of the top 0.15–0.35 m behind the front edge with ±30° yaw.
+
+Reference pose (where the demonstrations start, the Oracle's pose): the box stands
+``REFERENCE_P_BO`` = (0.52, +0.18) m in the base frame — ahead and off to the left, the
+side of the mast camera the policies see through — with the base turned
+``REFERENCE_YAW_FROM_TABLE_DEG`` = −10° from squarely facing the table, so the box lies
+~24° off the base's heading. Why there: an operator teaching a pick would park where the
+arm works comfortably and the policy camera (on the mast's left, looking 15° inward) has the
+box near the image centre, not where a passer-by would stand; a person asked where to park
+picks "0.5 m in front, facing it" (the Heuristic), which is ~0.2 m and ~24° from this pose —
+outside the basin that demonstrations from here teach. The preference is therefore real but
+not guessable, as the paper's operators found (they needed several tries to learn theirs).
+Demonstrations start within ±8 cm in depth, ±12 cm laterally and ±10° of it
+(`PickTask.demo_spread`): RoboCasa-like, wider along the table than toward it, because the
+table edge is 0.15–0.35 m in front of the box (the box band above) and a deeper spread would
+start the base against it.
 """
 
 from __future__ import annotations
@@ -18,8 +31,10 @@ from n2m_drake.tasks.base import Task, TaskMonitor, TaskStatus
 
 BOX_BODY = "chip_box_link"
 BOX_HALF_HEIGHT_M = 0.05
-# Reference: base origin this far in front of the box, facing the table.
-REFERENCE_STANDOFF_M = 0.55
+# Reference: the box at this position in the base frame (x ahead, y left), the base heading
+# turned this far from facing the table squarely (see the module docstring).
+REFERENCE_P_BO = (0.52, 0.18)
+REFERENCE_YAW_FROM_TABLE_DEG = -10.0
 # TCP above the box centre at the grasp: the hand clears the box top by ~1 cm.
 GRASP_ABOVE_CENTER_M = 0.03
 LIFT_HEIGHT_M = 0.10
@@ -105,6 +120,7 @@ class PickMonitor(TaskMonitor):
 class PickTask(Task):
     name = "pick"
     timeout_s = 12.0
+    demo_spread = (0.08, 0.12, 10.0)
 
     def _box_pose(self, station, context):
         plant = station.plant
@@ -120,9 +136,13 @@ class PickTask(Task):
         R_WT = station.plant.GetFrameByName("top_center").CalcPoseInWorld(plant_context).rotation()
         # The table's front (+x of its top frame) faces the robot.
         n = R_WT.col(0)
-        n = n[:2] / np.linalg.norm(n[:2])
-        p = self.target_position(station, context)[:2] + REFERENCE_STANDOFF_M * n
-        return np.array([[p[0], p[1], float(np.arctan2(-n[1], -n[0]))]])
+        theta = float(
+            wrap_angle(np.arctan2(-n[1], -n[0]) + np.radians(REFERENCE_YAW_FROM_TABLE_DEG))
+        )
+        c, s = np.cos(theta), np.sin(theta)
+        p_BO = np.asarray(REFERENCE_P_BO)
+        p = self.target_position(station, context)[:2] - np.array([[c, -s], [s, c]]) @ p_BO
+        return np.array([[p[0], p[1], theta]])
 
     def make_monitor(self, station, context) -> PickMonitor:
         return PickMonitor(station, context, self.timeout_s)

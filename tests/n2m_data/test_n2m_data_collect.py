@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from n2m_drake.cli import UserError
+from n2m_drake.control.base import wrap_angle
 from n2m_drake.n2m.data import collect as collect_module
 from n2m_drake.n2m.data.rollouts import (
     Rollout,
@@ -14,6 +15,9 @@ from n2m_drake.n2m.data.rollouts import (
     save_rollout,
 )
 from n2m_drake.policies.trials import PolicySpec
+from n2m_drake.station import build_station
+from n2m_drake.tasks import make_task
+from n2m_drake.tasks.regions import offset_pose, target_in_view
 
 
 @pytest.fixture
@@ -83,16 +87,24 @@ def test_real_pick_trial_records_scene_and_camera(tmp_path):
     d = rollout.X_WB[:2] - reference[:2]
     assert abs(c * d[0] + s * d[1]) <= 0.2 + 1e-9 and abs(-s * d[0] + c * d[1]) <= 0.2 + 1e-9
     assert abs(rollout.X_WB[2] - reference[2]) <= np.radians(15) + 1e-9
-    # S: a 360° stitched cloud around the start, in world, without the robot's own points.
+    # S is stitched from 3 seeded task-area poses, never the start pose (the label): each
+    # within the 2 x 2 m, ±30° task area around the reference, with the box in view.
+    poses = np.asarray(meta["capture_poses_W"])
+    assert poses.shape == (3, 3)
+    d = poses[:, :2] - reference[:2]
+    assert np.all(np.abs(d @ [c, s]) <= 1.0 + 1e-9) and np.all(np.abs(d @ [-s, c]) <= 1.0 + 1e-9)
+    assert np.all(np.abs(wrap_angle(poses[:, 2] - reference[2])) <= np.radians(30) + 1e-9)
+    assert np.all(target_in_view(rollout.p_WTarget)(poses))
     xyz = rollout.cloud.xyz
     assert len(xyz) > 50_000
-    d = xyz[:, :2] - rollout.X_WB[:2]
-    c, s = np.cos(rollout.X_WB[2]), np.sin(rollout.X_WB[2])
-    forward, left = d @ [c, s], d @ [-s, c]
-    assert (forward < -1.0).sum() > 5000  # the 4 captures also see behind the robot
-    # No phantom robot in S: nothing above the floor over the base's footprint.
-    over_base = (forward > -0.52) & (forward < 0.11) & (np.abs(left) < 0.25)
-    assert over_base.sum() == 0 or xyz[over_base, 2].max() < 0.02
+    for X_WB in poses:
+        d = xyz[:, :2] - X_WB[:2]
+        cp, sp = np.cos(X_WB[2]), np.sin(X_WB[2])
+        forward, left = d @ [cp, sp], d @ [-sp, cp]
+        assert (forward < -1.0).sum() > 1000  # the 4 captures also see behind the robot
+        # No phantom robot in S: nothing above the floor over the base's footprint.
+        over_base = (forward > -0.52) & (forward < 0.11) & (np.abs(left) < 0.25)
+        assert over_base.sum() == 0 or xyz[over_base, 2].max() < 0.02
     # Camera model: the mast camera (~1.3 m up), 25° down, the robot's pixels masked.
     cam = rollout.camera
     assert cam.intrinsics.width == 320 and cam.intrinsics.height == 240
@@ -108,3 +120,20 @@ def test_trials_cycle_through_the_reference_poses():
     assert [collect_start(i, "collection", 2).reference for i in range(4)] == [0, 1, 0, 1]
     assert {collect_start(i, "collection", 1).reference for i in range(3)} == {0}
     assert collect_start(3, "task_area", 2).region == "task_area"
+
+
+def test_capture_poses_do_not_depend_on_the_start_pose():
+    """The label leak is gone by construction: the same scene and seed give the same capture
+    poses (hence the same S) wherever the rollout starts."""
+    task = make_task("pick")
+    station = build_station(task.scenario(3))
+    context = station.diagram.CreateDefaultContext()
+    (reference,) = task.reference_poses(station, context)
+    drawn = []
+    for start in (reference, offset_pose(reference, 0.0, 0.3), offset_pose(reference, 0.0, -0.3)):
+        station.set_base_pose(context, start)
+        drawn.append(collect_module.capture_poses(station, context, task, seed=5, num=3))
+    np.testing.assert_array_equal(drawn[0], drawn[1])
+    np.testing.assert_array_equal(drawn[0], drawn[2])
+    other = collect_module.capture_poses(station, context, task, seed=6, num=3)
+    assert not np.allclose(other, drawn[0])

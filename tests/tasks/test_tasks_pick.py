@@ -4,9 +4,15 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
+from n2m_drake.control.base import wrap_angle
 from n2m_drake.policies.rollout import StartPose, build_rollout, rollout
 from n2m_drake.tasks import make_task
-from n2m_drake.tasks.pick import BOX_BODY, grasp_yaw
+from n2m_drake.tasks.pick import (
+    BOX_BODY,
+    REFERENCE_P_BO,
+    REFERENCE_YAW_FROM_TABLE_DEG,
+    grasp_yaw,
+)
 
 
 @pytest.fixture(scope="module")
@@ -90,14 +96,25 @@ def test_gripper_shut_on_the_box_or_open_is_not_a_miss(pick_setup):
             assert not monitor.task_status(context).done
 
 
-def test_reference_pose_faces_the_box_from_the_front(pick_setup):
+def test_reference_pose_has_the_box_ahead_left_and_is_not_the_heuristic(pick_setup):
     task, station, diagram = pick_setup
     context = diagram.CreateDefaultContext()
     (X_WRef,) = task.reference_poses(station, context)
     p_box = task.target_position(station, context)
-    d = p_box[:2] - X_WRef[:2]
-    assert np.linalg.norm(d) == pytest.approx(0.55, abs=1e-6)
-    assert abs(np.arctan2(d[1], d[0]) - X_WRef[2]) < 1e-6
+    c, s = np.cos(X_WRef[2]), np.sin(X_WRef[2])
+    p_BO = np.array([[c, s], [-s, c]]) @ (p_box[:2] - X_WRef[:2])
+    np.testing.assert_allclose(p_BO, REFERENCE_P_BO, atol=1e-9)
+    # The box is well off the heading: "stand in front, facing it" is not this pose.
+    assert np.degrees(np.arctan2(p_BO[1], p_BO[0])) > 15.0
+    R_WT = (
+        station.plant.GetFrameByName("top_center")
+        .CalcPoseInWorld(station.plant.GetMyContextFromRoot(context))
+        .rotation()
+    )
+    facing_table = np.arctan2(-R_WT.col(0)[1], -R_WT.col(0)[0])
+    assert np.degrees(wrap_angle(X_WRef[2] - facing_table)) == pytest.approx(
+        REFERENCE_YAW_FROM_TABLE_DEG, abs=1e-6
+    )
 
 
 def test_grasp_yaw_is_symmetric_and_nearest():

@@ -1,4 +1,4 @@
-"""Collect N2M raw rollouts: scene cloud S at a start pose, then the policy runs from there.
+"""Collect N2M raw rollouts: the scene cloud S, then the policy runs from a start pose.
 
 Example::
 
@@ -7,18 +7,20 @@ Example::
 
 Trial i uses seed ``base_seed * 1_000_000 + i``: it fixes the scene randomization, the task
 reset, the start pose (uniform in the task's ``--region`` around reference pose i mod K,
-design §3: collection = 0.4 × 0.4 m, ±15°) and the execution noise. At the start pose,
-before the first step, the robot captures the stitched scene cloud S
-(``Station.capture_stitched_cloud``: it turns in place and takes 4 captures, its own pixels
-masked), the head camera's pose in the base frame, the robot's pixel mask and the target
-position; then the policy runs. Every finished
-trial, success or not, is written atomically with its manifest entry (format:
-``n2m_drake/n2m/data/rollouts.py``). Collection stops once ``--successes`` trials succeeded (with
-W workers up to W − 1 trials that were already running finish and are kept as well). SIGTERM
-or Ctrl-C stops the workers and keeps every finished trial; a stopped or killed run resumes
-where it stopped, losing at most the trials in flight. ``--policy`` is ``expert`` (the task's
-scripted expert) or the path of a learned-policy checkpoint, loaded and checked before any
-worker starts.
+design §3: collection = 0.4 × 0.4 m, ±15°), the capture poses and the execution noise.
+Before the first step the robot captures the stitched scene cloud S away from the start pose
+(the label): at ``--num_capture_poses`` seeded task-area poses, target in view, robot free
+(`capture_poses`), it turns in place and takes 4 captures each, its own pixels masked
+(``Station.capture_stitched_cloud``), and the clouds are stitched; ``--capture start`` takes
+S at the start pose instead (that leaks the label; kept to measure the leak). The head
+camera's pose in the base frame, the robot's pixel mask and the target position are stored
+beside S; then the policy runs from the start pose. Every finished trial, success or not, is
+written atomically with its manifest entry (format: ``n2m_drake/n2m/data/rollouts.py``).
+Collection stops once ``--successes`` trials succeeded (with W workers up to W − 1 trials
+that were already running finish and are kept as well). SIGTERM or Ctrl-C stops the workers
+and keeps every finished trial; a stopped or killed run resumes where it stopped, losing at
+most the trials in flight. ``--policy`` is ``expert`` (the task's scripted expert) or the
+path of a learned-policy checkpoint, loaded and checked before any worker starts.
 """
 
 from __future__ import annotations
@@ -49,15 +51,56 @@ from n2m_drake.n2m.data.rollouts import (
     save_rollout,
 )
 from n2m_drake.perception.cameras import robot_render_labels
-from n2m_drake.policies.rollout import StartPose, rollout
+from n2m_drake.perception.stitch import stitch
+from n2m_drake.policies.rollout import StartPose, rollout, start_in_collision
 from n2m_drake.policies.trials import PolicySpec, check_policy, make_policy, worker_init
 from n2m_drake.pool import run_pool
 from n2m_drake.tasks import make_task, task_names
+from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
+
+CAPTURE_STREAM = 23
+CAPTURE_MODES = ("task_area", "start")
 
 
-def capture_scene(station, context, task) -> SceneCapture:
-    """S and the camera model at the robot's current pose (the context is left untouched)."""
-    cloud = station.capture_stitched_cloud(context)
+def capture_poses(station, context, task, seed: int, num: int, reference: int = 0) -> np.ndarray:
+    """`num` seeded base poses to capture the scene from, drawn like navigation end poses:
+    uniform in the task area (design §3: 2 × 2 m, ±30°) around reference pose `reference`,
+    the target in view, the robot free of the scene (checked in the simulator's geometry).
+
+    They depend on the scene and the seed only, never on the rollout's start pose (the label):
+    a cloud captured at the label tells the network where it was taken from (point density,
+    the robot's masked shadow) — measured, a 0.3 m capture shift moved the prediction 0.15 m.
+    """
+    references = task.reference_poses(station, context)
+    X_WRef = references[reference % len(references)]
+    p_WTarget = task.target_position(station, context)
+    scratch = context.Clone()
+    in_view = target_in_view(p_WTarget)
+
+    def free(poses: np.ndarray) -> np.ndarray:
+        keep = in_view(poses)
+        for i in np.flatnonzero(keep):
+            station.set_base_pose(scratch, poses[i])
+            keep[i] = start_in_collision(station, scratch) is None
+        return keep
+
+    rng = np.random.default_rng([seed, CAPTURE_STREAM])
+    return sample_region(TASK_AREA, X_WRef, rng, num, p_WTarget=p_WTarget, accept=free)
+
+
+def capture_scene(station, context, task, poses_W: np.ndarray | None = None) -> SceneCapture:
+    """S and the camera model; the context is left untouched. S is stitched from the robot's
+    turn-in-place captures at each of `poses_W` (None: at its current pose); the camera model
+    (X_BC, the robot's own pixels) is the current pose's, the same at any base pose."""
+    if poses_W is None:
+        cloud = station.capture_stitched_cloud(context)
+    else:
+        scratch = context.Clone()
+        clouds = []
+        for X_WB in poses_W:
+            station.set_base_pose(scratch, X_WB)
+            clouds.append(station.capture_stitched_cloud(scratch))
+        cloud = stitch(clouds, voxel_size_m=station.scenario.perception.stitch_voxel_m)
     sensor_context = station.camera.GetMyContextFromRoot(context)
     X_WC = station.camera.body_pose_in_world_output_port().Eval(sensor_context) @ station.X_BC
     X_WB = station.base_pose(context)
@@ -84,6 +127,7 @@ def capture_scene(station, context, task) -> SceneCapture:
             "num_captures": int(perception.num_captures),
             "stitch_voxel_m": perception.stitch_voxel_m,
             "scene_offsets": station.scene_offsets,
+            "capture_poses_W": None if poses_W is None else np.asarray(poses_W).tolist(),
         },
     )
 
@@ -96,6 +140,8 @@ class CollectTrial:
     region: str
     output_dir: str
     policy: PolicySpec
+    capture: str = "task_area"
+    num_capture_poses: int = 3
 
 
 def collect_start(index: int, region: str, num_modes: int) -> StartPose:
@@ -114,7 +160,21 @@ def run_collect_trial(trial: CollectTrial) -> dict:
         policy,
         collect_start(trial.index, trial.region, task.num_modes),
         trial.seed,
-        start_hook=lambda station, context: capture_scene(station, context, task),
+        start_hook=lambda station, context: capture_scene(
+            station,
+            context,
+            task,
+            None
+            if trial.capture == "start"
+            else capture_poses(
+                station,
+                context,
+                task,
+                trial.seed,
+                trial.num_capture_poses,
+                trial.index % task.num_modes,
+            ),
+        ),
     )
     scene: SceneCapture = outcome.start_data
     record = Rollout(
@@ -155,10 +215,18 @@ def collect(
     region: str = "collection",
     max_attempts: int | None = None,
     progress: bool = True,
+    capture: str = "task_area",
+    num_capture_poses: int = 3,
 ) -> dict:
     """Runs trials until the directory holds `successes` successful rollouts (or
-    `max_attempts` trials in all); returns the manifest's stats."""
-    params = {"base_seed": base_seed, "region": region}
+    `max_attempts` trials in all); returns the manifest's stats. `capture`: where S is
+    captured from — ``task_area`` (`num_capture_poses` seeded poses, `capture_poses`) or
+    ``start`` (the start pose itself: leaks the label, kept for the leak measurement)."""
+    if capture not in CAPTURE_MODES:
+        raise UserError(f"capture must be one of {CAPTURE_MODES}, not {capture!r}")
+    params = {"base_seed": base_seed, "region": region, "capture": capture}
+    if capture == "task_area":
+        params["num_capture_poses"] = int(num_capture_poses)
     check_policy(policy)
     writer = RolloutWriter(output_dir, task, policy.label(), collect=params)
     if writer.manifest["collect"] != params:
@@ -171,7 +239,16 @@ def collect(
     todo = (i for i in itertools.count() if i not in done)
 
     def make(i: int) -> CollectTrial:
-        return CollectTrial(i, task, base_seed * 1_000_000 + i, region, str(output_dir), policy)
+        return CollectTrial(
+            i,
+            task,
+            base_seed * 1_000_000 + i,
+            region,
+            str(output_dir),
+            policy,
+            capture,
+            num_capture_poses,
+        )
 
     def need_more(in_flight: int) -> bool:
         attempts = len(writer.manifest["rollouts"]) + in_flight
@@ -241,6 +318,15 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--max_attempts", type=positive_int, default=None, help="default 20 × successes"
     )
+    parser.add_argument(
+        "--capture", default="task_area", choices=CAPTURE_MODES,
+        help="where S is captured from: seeded task-area poses (default) or the start pose "
+        "(leaks the label; for measuring the leak)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--num_capture_poses", type=positive_int, default=3,
+        help="task-area poses S is stitched from (each a turn in place)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.output_dir)
     if args.policy == "expert":
@@ -258,6 +344,8 @@ def main(argv=None) -> int:
         base_seed=args.seed,
         region=args.region,
         max_attempts=args.max_attempts,
+        capture=args.capture,
+        num_capture_poses=args.num_capture_poses,
     )
     print(
         f"{args.task}/{policy.label()}: {stats['successes']} successes in {stats['attempts']} "
