@@ -70,8 +70,21 @@ class SignalStop:
             self.armed = False
 
 
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """Workers spawned inside start with SIGINT blocked (the mask survives fork and exec), so
+    Ctrl-C cannot interrupt their start-up before `_init_worker` ignores it; in this process
+    a SIGINT waits until the block ends, it is not lost."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def _init_worker(initializer: Callable[[], None] | None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     if initializer is not None:
         initializer()
 
@@ -123,8 +136,12 @@ def run_pool(
         finished = False
         try:
             while True:
-                while len(pending) < workers and (task := next_task(len(pending))) is not None:
-                    pending[pool.submit(fn, task)] = task
+                with _sigint_blocked():  # submit spawns the workers
+                    while len(pending) < workers:
+                        task = next_task(len(pending))
+                        if task is None:
+                            break
+                        pending[pool.submit(fn, task)] = task
                 if not pending:
                     break
                 with stop.armed_section():

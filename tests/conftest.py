@@ -67,9 +67,12 @@ def scene():
     return make_scene()
 
 
-def write_rollouts(root, num: int, *, fail_every: int = 0) -> list[Rollout]:
-    """`num` synthetic rollouts (labels jittered around the scene's label) and a manifest."""
-    writer = RolloutWriter(root, "synthetic", "expert")
+def write_rollouts(
+    root, num: int, *, fail_every: int = 0, task: str = "synthetic", collect: dict | None = None
+) -> list[Rollout]:
+    """`num` synthetic rollouts (labels jittered around the scene's label) and a manifest
+    (of `task`, with the `collect` parameters of `n2m.data.collect`)."""
+    writer = RolloutWriter(root, task, "expert", collect=collect)
     rollouts = []
     for i in range(num):
         cloud, camera, target, label = make_scene(seed=i)
@@ -83,7 +86,7 @@ def write_rollouts(root, num: int, *, fail_every: int = 0) -> list[Rollout]:
             camera=camera,
             p_WTarget=target,
             metadata={
-                "task": "synthetic",
+                "task": task,
                 "reason": None if success else "timeout",
                 "X_WB_reference": label.tolist(),
             },
