@@ -32,13 +32,40 @@ def bench_sim(duration_s: float = 3.0) -> dict:
     scenario = load_scenario(filename=DIAGRAMS_DIR / "pick.yaml")
     result = simulate(scenario, duration_s=duration_s, arm_motion="wave")
     m = result.metrics
+    rollouts = bench_rollouts()
     return {
+        **rollouts,
         "realtime_rate": m["realtime_rate"],
         "sim_time_s": m["sim_time_s"],
         "wall_time_s": m["wall_time_s"],
         "build_time_s": m["build_time_s"],
         "time_step_s": scenario.plant_config.time_step,
         "camera_fps": scenario.head_camera.fps,
+    }
+
+
+def bench_rollouts(seeds: tuple[int, ...] = (0, 1, 2)) -> dict:
+    """Real-time rate of policy rollouts as collection runs them: the pick expert from the
+    reference pose (policy camera at 10 Hz, no head-camera streaming), one process; the
+    rate is sim time over the simulation's wall time, `rollout_setup_s` is the rest of a
+    trial (station build, reset)."""
+    from n2m_drake.policies.rollout import StartPose, rollout
+    from n2m_drake.tasks import make_task
+
+    task = make_task("pick")
+    sim_s = wall_s = setup_s = 0.0
+    successes = 0
+    for seed in seeds:
+        outcome = rollout(task, task.make_expert(None), StartPose(), seed)
+        sim_s += outcome.sim_time_s
+        wall_s += outcome.sim_wall_time_s
+        setup_s += outcome.wall_time_s - outcome.sim_wall_time_s
+        successes += int(outcome.success)
+    return {
+        "rollout_realtime_rate": sim_s / wall_s,
+        "rollout_setup_s": setup_s / len(seeds),
+        "rollout_successes": successes,
+        "rollout_trials": len(seeds),
     }
 
 

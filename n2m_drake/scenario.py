@@ -189,9 +189,11 @@ class Scenario:
 
 
 def default_plant_config() -> MultibodyPlantConfig:
-    """SAP + point contact at 1 ms: holds a friction grasp of the light box (design §10)."""
+    """SAP + point contact at 2 ms: holds a friction grasp of the light box (design §10 measured
+    the grasp at 1 ms; at 2 ms the experts and the task tests still hold it, and a rollout
+    runs ~2.2× faster — collection is the pipeline's bottleneck). TAMSI at 2 ms diverged."""
     return MultibodyPlantConfig(
-        time_step=0.001, contact_model="point", discrete_contact_approximation="sap"
+        time_step=0.002, contact_model="point", discrete_contact_approximation="sap"
     )
 
 

@@ -1,26 +1,31 @@
-"""Held-out evaluation of an N2M checkpoint on rollouts it was not trained on.
+"""Held-out evaluation of an N2M checkpoint on what the robot sees at run time.
 
     python -m n2m_drake.n2m.evaluate --checkpoint artifacts/checkpoints/pick.pt \\
-        --data outputs/n2m_rollouts/pick_cnn --output artifacts/checkpoints/pick.eval.json
+        --data outputs/n2m_rollouts/pick --output artifacts/checkpoints/pick.eval.json
 
 For every held-out successful rollout (the validation split stored next to the checkpoint in
-``<checkpoint>.metrics.json`` by ``n2m.train --copy_to``, or ``--rollouts all``) and each of up
-to ``--views`` of its kept augmentation viewpoints (`N2MDataset`, the checkpoint's augmentation
-config, deterministic), the scene cloud S is rendered from that viewpoint and fed through the
-full inference pipeline (`N2MInference`: filter → network → candidates → footprint), exactly
-what the station's predictor does with a head-camera view. Reported per task:
+``<checkpoint>.metrics.json`` by ``n2m.train --copy_to``, or ``--rollouts all``) the rollout's
+own scene is rebuilt (its seed fixes the layout and the task state) and the robot stands at
+``--views`` seeded navigation end poses (task area around the reference of the label's mode,
+target in view, robot free: `policies.rollout.task_area_poses`). At each, the **real head-camera
+capture** goes through the full inference pipeline (`N2MInference`: filter → network →
+candidates → footprint), exactly what the predictor does in the sequence. Beside it, labelled
+``rendered_*``, the same pose's view re-rendered from the stitched cloud S (the training
+input), and their discrepancy ``render_gap_*`` (the augmentation's domain gap). Reported:
 
 - ``nll``: −log p of the rollout's own successful start pose under the predicted mixture;
-- ``dist_nearest_success_m`` / ``yaw_to_nearest_success_deg``: from the chosen pose to the
+- ``n2m_dist_nearest_success_m`` / ``_yaw_to_nearest_success_deg``: from the chosen pose to the
   nearest successful start pose of *any* rollout of the directory, all poses expressed in their
   scene's task frame (origin at the target, x along the reference pose's heading), so scenes
   with different object placements are comparable;
-- ``dist_label_m``: to the rollout's own successful pose;
-- the same distances for two references: the viewpoint itself (no repositioning) and the task's
-  reference pose (the demonstrations' pose; with several, the one nearest the rollout's own
-  successful start);
-- ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight)
-  and, for K ≥ 2, the distance between the two heaviest modes.
+- ``n2m_dist_label_m`` / ``_yaw_to_label_deg``: to the rollout's own successful pose; the same
+  for the task's reference pose (``reference_*``, the demonstrations' pose of the label's mode);
+- ``capture_shift_prediction_m_median``: how far the predicted world pose moves when the same
+  scene is captured 0.3 m to either side of the first navigation pose (the capture-pose leak
+  check: a model that reads where the cloud was taken from moves with it);
+- ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight),
+  the modes chosen (``chosen_mode_counts``, nearest reference) and, for K ≥ 2, the distance
+  between the two heaviest modes.
 """
 
 from __future__ import annotations
@@ -35,13 +40,20 @@ import numpy as np
 
 from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose, se2_inverse
-from n2m_drake.n2m.data.dataset import N2MDataset
-from n2m_drake.n2m.data.render import RenderParams
+from n2m_drake.n2m.data.render import RenderParams, SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
 from n2m_drake.n2m.inference import N2MInference
 from n2m_drake.n2m.model import load_checkpoint
 from n2m_drake.perception.stitch import wrap_angle
+from n2m_drake.policies.rollout import (
+    build_rollout,
+    place_robot,
+    start_in_collision,
+    task_area_poses,
+)
 from n2m_drake.runs import write_json
+from n2m_drake.tasks import make_task
+from n2m_drake.tasks.regions import offset_pose
 
 
 def task_frame(rollout) -> np.ndarray:
@@ -70,7 +82,44 @@ def _augment_config(extra: dict) -> AugmentConfig:
     return AugmentConfig(**data)
 
 
-def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 10) -> dict:
+EVAL_STREAM = 41
+SHIFT_M = 0.3
+
+
+def _pose_errors(rollout, chosen_W, all_success_T, reference_W) -> dict:
+    """Distances of a chosen pose (and of its two references) as in the module docstring."""
+    chosen_T = in_task_frame(rollout, chosen_W[None])
+    label_T = in_task_frame(rollout, rollout.X_WB[None])
+    refs_T = in_task_frame(rollout, reference_W)
+    nearest_ref = int(np.argmin(np.linalg.norm(refs_T[:, :2] - label_T[:, :2], axis=1)))
+    row = {}
+    for name, pose_T in (("n2m", chosen_T), ("reference", refs_T[nearest_ref : nearest_ref + 1])):
+        d, yaw = nearest(pose_T, all_success_T)
+        row[f"{name}_dist_nearest_success_m"] = float(d[0])
+        row[f"{name}_yaw_to_nearest_success_deg"] = float(yaw[0])
+        row[f"{name}_dist_label_m"] = float(np.linalg.norm(pose_T[0, :2] - label_T[0, :2]))
+        row[f"{name}_yaw_to_label_deg"] = float(
+            np.degrees(abs(wrap_angle(pose_T[0, 2] - label_T[0, 2])))
+        )
+    return row
+
+
+def _gap(a_W: np.ndarray, b_W: np.ndarray) -> tuple[float, float]:
+    """Position (m) and yaw (deg) between two world poses."""
+    return float(np.linalg.norm(a_W[:2] - b_W[:2])), float(
+        np.degrees(abs(wrap_angle(a_W[2] - b_W[2])))
+    )
+
+
+def _label_mode(rollout, reference_W: np.ndarray) -> int:
+    return int(np.argmin(np.linalg.norm(reference_W[:, :2] - rollout.X_WB[:2], axis=1)))
+
+
+def evaluate(
+    checkpoint: Path, data: Path, rollouts: str = "val", views: int = 10, seed: int = 0
+) -> dict:
+    """Held-out metrics from real head-camera captures at navigation poses, with the
+    re-rendered input at the same poses beside them (see the module docstring)."""
     loaded = load_checkpoint(checkpoint)
     augment = _augment_config(loaded.extra)
     inference = N2MInference(loaded.model)
@@ -78,7 +127,6 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
     successes = [e for e in manifest["rollouts"] if e["success"] and e.get("file")]
     loaded_successes = [load_rollout(data / e["file"]) for e in successes]
     all_success_T = np.stack([in_task_frame(r, r.X_WB[None])[0] for r in loaded_successes])
-    dataset = N2MDataset(data, split="all", config=augment, lenient=True)
     if rollouts == "val":
         metrics_file = checkpoint.with_suffix(".metrics.json")
         if not metrics_file.is_file():
@@ -88,45 +136,71 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
             )
         held_out = set(json.loads(metrics_file.read_text())["val_rollouts"])
     else:
-        held_out = set(dataset.rollout_indices)
-    rows = []
-    for r, rollout in enumerate(dataset.rollouts):
-        if rollout.index not in held_out:
-            continue
-        poses = dataset.views[r].poses_WB
-        pick = np.linspace(0, len(poses) - 1, min(views, len(poses))).round().astype(int)
-        reference_W = np.asarray(rollout.metadata["X_WB_reference"], dtype=float).reshape(-1, 3)
-        for k in np.unique(pick):
-            view = poses[k]
-            result = inference.predict(dataset.view_cloud(r, int(k)), view)
-            chosen_T = in_task_frame(rollout, result.X_WB[None])
-            view_T = in_task_frame(rollout, view[None])
-            label_T = in_task_frame(rollout, rollout.X_WB[None])
-            # With several reference poses (close_drawer), the one of the label's mode.
-            refs_T = in_task_frame(rollout, reference_W)
-            nearest_ref = int(np.argmin(np.linalg.norm(refs_T[:, :2] - label_T[:, :2], axis=1)))
-            ref_T = refs_T[nearest_ref : nearest_ref + 1]
-            row = {"rollout": rollout.index, "view": int(k)}
-            row["nll"] = float(result.nll_W(rollout.X_WB[None], view)[0])
-            for name, pose_T in (("n2m", chosen_T), ("view", view_T), ("reference", ref_T)):
-                d, yaw = nearest(pose_T, all_success_T)
-                row[f"{name}_dist_nearest_success_m"] = float(d[0])
-                row[f"{name}_yaw_to_nearest_success_deg"] = float(yaw[0])
-                row[f"{name}_dist_label_m"] = float(np.linalg.norm(pose_T[0, :2] - label_T[0, :2]))
-            row["weights"] = [float(w) for w in result.weights]
-            if len(result.means_W) > 1:  # how far apart the two best modes are (m)
-                row["mode_separation_m"] = float(
-                    np.linalg.norm(result.means_W[0, :2] - result.means_W[1, :2])
-                )
-            row["collision_free"] = bool(result.collision_free)
-            row["inference_ms"] = result.timing_ms["total"]
-            rows.append(row)
-    if not rows:
+        held_out = {r.index for r in loaded_successes}
+    if not held_out & {r.index for r in loaded_successes}:
         hint = "; --rollouts all evaluates on every rollout" if rollouts == "val" else ""
         raise UserError(
-            f"no held-out rollouts with kept viewpoints in {data} (the checkpoint's "
+            f"no held-out successful rollouts in {data} (the checkpoint's "
             f"validation split: {sorted(held_out) or 'none'}){hint}"
         )
+    task = make_task(manifest["task"])
+    rows, shifts = [], []
+    for rollout in loaded_successes:
+        if rollout.index not in held_out:
+            continue
+        reference_W = np.asarray(rollout.metadata["X_WB_reference"], dtype=float).reshape(-1, 3)
+        # The rollout's own scene (same seed: layout and task state), the robot at navigation
+        # poses around the reference of the label's mode, as the sequence brings it there.
+        station, _, diagram = build_rollout(task, task.make_expert(None), rollout.seed)
+        context = diagram.CreateDefaultContext()
+        place_robot(task, station, context, rollout.X_WB, rollout.seed)
+        rng = np.random.default_rng([seed, rollout.seed, EVAL_STREAM])
+        navs = task_area_poses(
+            task, station, context, rng, views, _label_mode(rollout, reference_W)
+        )
+        renderer = SceneRenderer(rollout.cloud.xyz, rollout.camera, augment.render)
+        for k, nav in enumerate(navs):
+            place_robot(task, station, context, nav, rollout.seed)
+            real = inference.predict(station.capture_cloud(context), nav)
+            rendered_view = rollout.cloud.select(renderer.render(nav[None]).indices[0])
+            rendered = inference.predict(rendered_view, nav)
+            row = {"rollout": rollout.index, "view": k, "navigation_pose": nav.tolist()}
+            row["nll"] = float(real.nll_W(rollout.X_WB[None], nav)[0])
+            row.update(_pose_errors(rollout, real.X_WB, all_success_T, reference_W))
+            row["rendered_nll"] = float(rendered.nll_W(rollout.X_WB[None], nav)[0])
+            row.update(
+                {
+                    f"rendered_{key}": value
+                    for key, value in _pose_errors(
+                        rollout, rendered.X_WB, all_success_T, reference_W
+                    ).items()
+                    if key.startswith("n2m_")
+                }
+            )
+            row["render_gap_m"], row["render_gap_deg"] = _gap(real.X_WB, rendered.X_WB)
+            row["weights"] = [float(w) for w in real.weights]
+            if len(real.means_W) > 1:  # how far apart the two best modes are (m)
+                row["mode_separation_m"] = float(
+                    np.linalg.norm(real.means_W[0, :2] - real.means_W[1, :2])
+                )
+            row["chosen_mode"] = int(
+                np.argmin(np.linalg.norm(reference_W[:, :2] - real.X_WB[:2], axis=1))
+            )
+            row["collision_free"] = bool(real.collision_free)
+            row["inference_ms"] = real.timing_ms["total"]
+            rows.append(row)
+        # The capture-pose check: the same scene captured 0.3 m to either side of the first
+        # navigation pose should give (nearly) the same world pose.
+        nav = navs[0]
+        place_robot(task, station, context, nav, rollout.seed)
+        base = inference.predict(station.capture_cloud(context), nav)
+        for side in (-1.0, 1.0):
+            moved = offset_pose(nav, 0.0, side * SHIFT_M)
+            place_robot(task, station, context, moved, rollout.seed)
+            if start_in_collision(station, context) is not None:
+                continue
+            shifted = inference.predict(station.capture_cloud(context), moved)
+            shifts.append(_gap(shifted.X_WB, base.X_WB)[0])
 
     def med(key):
         return float(statistics.median(row[key] for row in rows))
@@ -135,20 +209,37 @@ def evaluate(checkpoint: Path, data: Path, rollouts: str = "val", views: int = 1
         "task": loaded.extra.get("task"),
         "checkpoint": str(checkpoint),
         "data": str(data),
+        "input": "real head-camera captures at navigation poses (rendered_*: S re-rendered "
+        "at the same poses, the training input)",
         "held_out_rollouts": sorted(held_out),
         "num_predictions": len(rows),
         "nll_mean": float(np.mean([row["nll"] for row in rows])),
         "nll_median": med("nll"),
+        "rendered_nll_mean": float(np.mean([row["rendered_nll"] for row in rows])),
+        "render_gap_m_median": med("render_gap_m"),
+        "render_gap_deg_median": med("render_gap_deg"),
+        "capture_shift_m": SHIFT_M,
+        "capture_shift_prediction_m_median": float(np.median(shifts)) if shifts else None,
+        "capture_shift_pairs": len(shifts),
         "collision_free_fraction": float(np.mean([row["collision_free"] for row in rows])),
         "inference_ms_median": med("inference_ms"),
         "num_successful_rollouts": len(successes),
         "mode_weights_median": np.median([row["weights"] for row in rows], axis=0).tolist(),
+        "chosen_mode_counts": np.bincount(
+            [row["chosen_mode"] for row in rows], minlength=task.num_modes
+        ).tolist(),
     }
     if "mode_separation_m" in rows[0]:
         summary["mode_separation_m_median"] = med("mode_separation_m")
-    for name in ("n2m", "view", "reference"):
-        for key in ("dist_nearest_success_m", "yaw_to_nearest_success_deg", "dist_label_m"):
-            summary[f"{name}_{key}_median"] = med(f"{name}_{key}")
+    for key in (
+        "dist_nearest_success_m",
+        "yaw_to_nearest_success_deg",
+        "dist_label_m",
+        "yaw_to_label_deg",
+    ):
+        summary[f"n2m_{key}_median"] = med(f"n2m_{key}")
+        summary[f"rendered_n2m_{key}_median"] = med(f"rendered_n2m_{key}")
+        summary[f"reference_{key}_median"] = med(f"reference_{key}")
     return {"summary": summary, "predictions": rows}
 
 
@@ -157,11 +248,14 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--data", type=Path, required=True, help="the rollout directory")
     parser.add_argument("--rollouts", choices=("val", "all"), default="val")
-    parser.add_argument("--views", type=positive_int, default=10, help="viewpoints per rollout")
+    parser.add_argument(
+        "--views", type=positive_int, default=10, help="navigation poses per rollout"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seeds the navigation poses")
     parser.add_argument("--output", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
     check_output_file(args.output)
-    result = evaluate(args.checkpoint, args.data, args.rollouts, args.views)
+    result = evaluate(args.checkpoint, args.data, args.rollouts, args.views, args.seed)
     result["summary"]["command"] = "python -m n2m_drake.n2m.evaluate " + " ".join(
         sys.argv[1:] if argv is None else argv
     )

@@ -24,7 +24,7 @@ from n2m_drake.policies.controller import POLICY_PERIOD_S, PolicyController
 from n2m_drake.policies.demos import Episode
 from n2m_drake.station import build_station
 from n2m_drake.tasks.base import Task
-from n2m_drake.tasks.regions import REGIONS, offset_pose, sample_region, target_in_view
+from n2m_drake.tasks.regions import REGIONS, TASK_AREA, offset_pose, sample_region, target_in_view
 
 RESET_STREAM = 2
 NOISE_STREAM = 3
@@ -76,6 +76,8 @@ class Outcome:
     wall_time_s: float
     policy_steps: int
     X_WB_reference: list[list[float]] = field(default_factory=list)
+    #: Wall time of the simulation itself (build, reset and start hook excluded).
+    sim_wall_time_s: float = 0.0
     episode: Episode | None = None
     #: What ``rollout(start_hook=...)`` returned at the start pose (e.g. the scene cloud).
     start_data: Any = None
@@ -121,6 +123,36 @@ def build_rollout(task: Task, policy, seed: int, *, overrides: str | None = None
         builder.Connect(controller.GetOutputPort(port), station_system.GetInputPort(port))
     diagram = builder.Build()
     return station, controller, diagram
+
+
+def place_robot(task: Task, station, context, X_WB, seed: int) -> None:
+    """Stands the base at `X_WB` and resets the task's state as trial `seed` does (drawer and
+    door openings, the box in the hand for drop: drawn from the same seeded stream)."""
+    station.set_base_pose(context, X_WB)
+    task.reset(station, context, np.random.default_rng([seed, RESET_STREAM]))
+
+
+def task_area_poses(
+    task: Task, station, context, rng: np.random.Generator, num: int, reference: int = 0
+) -> np.ndarray:
+    """`num` base poses drawn like navigation end poses: uniform in the task area (design §3:
+    2 × 2 m, ±30°) around reference pose `reference`, the target in view, the robot free of
+    the scene (the simulator's geometry at the context's scene state). The context is left
+    untouched."""
+    references = task.reference_poses(station, context)
+    X_WRef = references[reference % len(references)]
+    p_WTarget = task.target_position(station, context)
+    scratch = context.Clone()
+    in_view = target_in_view(p_WTarget)
+
+    def free(poses: np.ndarray) -> np.ndarray:
+        keep = in_view(poses)
+        for i in np.flatnonzero(keep):
+            station.set_base_pose(scratch, poses[i])
+            keep[i] = start_in_collision(station, scratch) is None
+        return keep
+
+    return sample_region(TASK_AREA, X_WRef, rng, num, p_WTarget=p_WTarget, accept=free)
 
 
 def start_in_collision(station, context) -> str | None:
@@ -173,8 +205,7 @@ def rollout(
     context = simulator.get_mutable_context()
     references = task.reference_poses(station, context)
     X_WB_start = start.resolve(references, task.target_position(station, context), seed)
-    station.set_base_pose(context, X_WB_start)
-    task.reset(station, context, np.random.default_rng([seed, RESET_STREAM]))
+    place_robot(task, station, context, X_WB_start, seed)
     start_data = start_hook(station, context) if start_hook is not None else None
     monitor = task.make_monitor(station, context)
     status = {"reason": start_in_collision(station, context), "success": False}
@@ -193,6 +224,7 @@ def rollout(
             return EventStatus.ReachedTermination(None, result.reason or "success")
         return EventStatus.Succeeded()
 
+    t_sim = time.perf_counter()
     if status["reason"] is None:
         simulator.set_monitor(on_step)
         try:
@@ -202,6 +234,7 @@ def rollout(
                 status["reason"] = "timeout"
         except RuntimeError as e:  # e.g. a diverging contact solve
             status.update(reason=f"simulation_error:{str(e).splitlines()[0][:120]}", success=False)
+    sim_wall_time_s = time.perf_counter() - t_sim
 
     episode = None
     if record and controller.log:
@@ -224,6 +257,7 @@ def rollout(
         wall_time_s=time.perf_counter() - t_wall,
         policy_steps=controller.policy_steps,
         X_WB_reference=[[float(v) for v in r] for r in references],
+        sim_wall_time_s=sim_wall_time_s,
         episode=episode,
         start_data=start_data,
     )

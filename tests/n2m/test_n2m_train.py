@@ -179,26 +179,18 @@ def test_pretraining_lowers_reconstruction_and_feeds_training(
         train_module.train(bad, out, progress=False)
 
 
-def test_copy_to_and_held_out_evaluation(tmp_path, rollout_factory):
-    from n2m_drake.n2m import evaluate as evaluate_module
-
-    rollout_factory(tmp_path / "data", 5)
-    ship = tmp_path / "ship" / "synthetic.pt"
+def test_copy_to_ships_the_checkpoint_with_its_split(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 5, task="pick")
+    ship = tmp_path / "ship" / "pick.pt"
     train_module.main(
-        ["--task", "synthetic", "--data", str(tmp_path / "data"), "--num_components", "1",
+        ["--task", "pick", "--data", str(tmp_path / "data"), "--num_components", "1",
          "--output_dir", str(tmp_path / "runs"), "--debug", "--no_progress",
          "--copy_to", str(ship)]
     )  # fmt: skip
+    assert ship.is_file()
     split = json.loads(ship.with_suffix(".metrics.json").read_text())
-    out = tmp_path / "eval.json"
-    evaluate_module.main(["--checkpoint", str(ship), "--data", str(tmp_path / "data"),
-                          "--views", "3", "--output", str(out)])  # fmt: skip
-    result = json.loads(out.read_text())
-    summary = result["summary"]
-    assert summary["held_out_rollouts"] == split["val_rollouts"]
-    assert {row["rollout"] for row in result["predictions"]} <= set(split["val_rollouts"])
-    assert math.isfinite(summary["nll_mean"])
-    # The synthetic labels are the reference pose jittered by <= 8 cm: the reference is near a
-    # success, every prediction's distance is finite and non-negative.
-    assert summary["reference_dist_nearest_success_m_median"] < 0.1
-    assert summary["n2m_dist_nearest_success_m_median"] >= 0.0
+    # The held-out split n2m.evaluate reads (tests/n2m/test_n2m_evaluate_real.py).
+    assert split["val_rollouts"] and set(split["val_rollouts"]).isdisjoint(split["train_rollouts"])
+    assert "n2m.train" in split["command"]
+    config = json.loads(ship.with_suffix(".config.json").read_text())
+    assert config["task"] == "pick" and "machine" in config

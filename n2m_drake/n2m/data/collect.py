@@ -52,11 +52,10 @@ from n2m_drake.n2m.data.rollouts import (
 )
 from n2m_drake.perception.cameras import robot_render_labels
 from n2m_drake.perception.stitch import stitch
-from n2m_drake.policies.rollout import StartPose, rollout, start_in_collision
+from n2m_drake.policies.rollout import StartPose, rollout, task_area_poses
 from n2m_drake.policies.trials import PolicySpec, check_policy, make_policy, worker_init
 from n2m_drake.pool import run_pool
 from n2m_drake.tasks import make_task, task_names
-from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
 
 CAPTURE_STREAM = 23
 CAPTURE_MODES = ("task_area", "start")
@@ -71,21 +70,8 @@ def capture_poses(station, context, task, seed: int, num: int, reference: int = 
     a cloud captured at the label tells the network where it was taken from (point density,
     the robot's masked shadow) — measured, a 0.3 m capture shift moved the prediction 0.15 m.
     """
-    references = task.reference_poses(station, context)
-    X_WRef = references[reference % len(references)]
-    p_WTarget = task.target_position(station, context)
-    scratch = context.Clone()
-    in_view = target_in_view(p_WTarget)
-
-    def free(poses: np.ndarray) -> np.ndarray:
-        keep = in_view(poses)
-        for i in np.flatnonzero(keep):
-            station.set_base_pose(scratch, poses[i])
-            keep[i] = start_in_collision(station, scratch) is None
-        return keep
-
     rng = np.random.default_rng([seed, CAPTURE_STREAM])
-    return sample_region(TASK_AREA, X_WRef, rng, num, p_WTarget=p_WTarget, accept=free)
+    return task_area_poses(task, station, context, rng, num, reference)
 
 
 def capture_scene(station, context, task, poses_W: np.ndarray | None = None) -> SceneCapture:
