@@ -2,13 +2,16 @@
 
 import json
 
+import pytest
+
+from n2m_drake.cli import UserError
 from n2m_drake.experiments import reposition
 
 
 def test_oracle_pose_lets_the_expert_succeed(tmp_path):
     out = tmp_path / "r.json"
     argv = ["--task", "pick", "--predictors", "oracle", "stay", "--trials", "1",
-            "--policy", "expert", "--output", str(out)]  # fmt: skip
+            "--policy", "expert", "--output", str(out), "--workers", "1"]  # fmt: skip
     assert reposition.main(argv) == 0
     result = json.loads(out.read_text())
     (trial,) = result["trials"]
@@ -16,3 +19,48 @@ def test_oracle_pose_lets_the_expert_succeed(tmp_path):
     assert trial["stay"]["pose"] == trial["navigation_pose"]
     assert result["summary"]["oracle"]["successes"] == 1
     assert "experiments.reposition" in result["command"]
+    # Scenes never used for training: collections use base seeds below 1000.
+    assert trial["seed"] == reposition.DEFAULT_SEED * 1_000_000
+
+
+def _row(i, **outcomes):
+    row = {"trial": i, "seed": i, "navigation_pose": [0.0, 0.0, 0.0]}
+    for name, (success, mode) in outcomes.items():
+        row[name] = {"success": success, "reason": None if success else "timeout", "mode": mode}
+    return row
+
+
+def test_summary_of_hand_made_trials():
+    rows = [
+        _row(0, n2m=(True, 0), oracle=(True, 0)),
+        _row(1, n2m=(True, 1), oracle=(True, 1)),
+        _row(2, n2m=(False, 1), oracle=(True, 0)),
+        {**_row(3, oracle=(False, 1)), "n2m": {"success": False, "reason": "no_pose"}},
+    ]
+    summary = reposition.summarize(rows, ["n2m", "oracle"], num_modes=2)
+    assert summary["n2m"]["successes"] == 2 and summary["n2m"]["trials"] == 4
+    assert summary["n2m"]["success_rate"] == 0.5 and summary["n2m"]["no_pose"] == 1
+    assert summary["n2m"]["mode_counts"] == [1, 2]  # the no-pose trial has no mode
+    assert summary["oracle"]["successes"] == 3 and summary["oracle"]["mode_counts"] == [2, 2]
+    lo, hi = summary["oracle"]["ci95"]
+    assert 0.0 < lo < 0.75 < hi <= 1.0
+
+
+def test_resume_redoes_nothing_and_refuses_other_parameters(tmp_path, monkeypatch):
+    done = []
+
+    def fake(trial):
+        done.append(trial.index)
+        return _row(trial.index, oracle=(trial.index % 2 == 0, 0))
+
+    monkeypatch.setattr(reposition, "run_reposition_trial", fake)
+    out = tmp_path / "r.json"
+    kwargs = {"workers": 1, "output": out}
+    reposition.run("pick", ["oracle"], 3, 5, "expert", **kwargs)
+    assert done == [0, 1, 2]
+    result = reposition.run("pick", ["oracle"], 5, 5, "expert", **kwargs)
+    assert done == [0, 1, 2, 3, 4]
+    assert result["summary"]["oracle"]["successes"] == 3
+    assert json.loads(out.read_text())["summary"]["oracle"]["trials"] == 5
+    with pytest.raises(UserError, match="same parameters"):
+        reposition.run("pick", ["oracle"], 5, 6, "expert", **kwargs)

@@ -1,17 +1,26 @@
 """Reposition-then-manipulate trials: does the predicted base pose make the policy succeed?
 
-    python -m n2m_drake.experiments.reposition --task pick --predictors n2m stay oracle \\
-        --trials 10 --output artifacts/reposition/pick.json
+    python -m n2m_drake.experiments.reposition --task pick \\
+        --predictors n2m oracle reachability heuristic stay --trials 50 \\
+        --output artifacts/reposition/pick.json
 
-Trial i (seed ``seed * 1_000_000 + i``) builds the task's randomized scene, stands the base at
-a navigation end pose (a seeded task-area draw with the target in view and the footprint free,
-`run_sequence.navigation_end_pose`), captures the head camera's cloud there, asks each
-predictor for a base pose, and rolls the task's policy out from that pose in the same scene
-(the same seed). The base is placed at the predicted pose directly: planning is the sequencer's
-part. Writes success counts with 95 % intervals per predictor, per-trial poses and outcomes.
-``n2m`` uses ``artifacts/checkpoints/<task>.pt``; ``--policy`` defaults to the task's shipped
-CNN. A trial whose predictor finds no collision-free pose is a recorded failure
+Trial i (seed ``seed * 1_000_000 + i``; the default ``--seed 1000`` keeps these scenes apart
+from every collection, which use base seeds 0–999) builds the task's randomized scene with the
+task state of that seed (drawer/door openings, the box in the hand for drop), stands the base
+at a navigation end pose (a seeded task-area draw around reference pose i mod K, the target in
+view, the robot free: `policies.rollout.task_area_poses`; close_drawer alternates its two
+sides), captures the head camera's cloud there — the real view, what the sequence's predictor
+reads — asks each predictor for a base pose, and rolls the task's policy out from that pose in
+the same scene. The base is placed at the predicted pose directly: planning is the sequencer's
+part. A trial whose predictor finds no collision-free pose is a recorded failure
 (``no_pose``), not an error.
+
+Trials run in ``--workers`` processes; the output JSON is rewritten atomically after every
+trial, and a rerun of the same command resumes, redoing nothing finished (other parameters
+in an existing output are an error). ``n2m`` uses ``--checkpoint`` (default
+``artifacts/checkpoints/<task>.pt``); ``--policy`` defaults to the task's shipped CNN. The
+summary gives successes with 95 % intervals per predictor and, for several reference poses,
+which mode each predicted pose went to.
 """
 
 from __future__ import annotations
@@ -20,109 +29,236 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from n2m_drake.cli import check_output_file, positive_int, run_main
+import numpy as np
+
+from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.paths import repo_path
+from n2m_drake.policies.rollout import (
+    StartPose,
+    build_rollout,
+    place_robot,
+    rollout,
+    task_area_poses,
+)
+from n2m_drake.policies.trials import (
+    PolicySpec,
+    check_policy,
+    make_policy,
+    wilson_interval,
+    worker_init,
+)
+from n2m_drake.pool import run_pool
+from n2m_drake.predictors import make_predictor
+from n2m_drake.predictors.base import Observation
+from n2m_drake.predictors.config import N2M, Heuristic, Oracle, Reachability, Stay
 from n2m_drake.runs import write_json
-from n2m_drake.tasks import task_names
+from n2m_drake.tasks import make_task, task_names
 
 PREDICTORS = ("n2m", "stay", "oracle", "heuristic", "reachability")
+NAV_STREAM = 7
+DEFAULT_SEED = 1000
 
 
-def make_predictors(names: list[str], task_name: str) -> dict:
-    from n2m_drake.predictors import make_predictor
-    from n2m_drake.predictors.config import N2M, Heuristic, Oracle, Reachability, Stay
-
-    configs = {
-        "n2m": N2M(checkpoint=f"artifacts/checkpoints/{task_name}.pt"),
+def predictor_configs(task_name: str, checkpoint: str | None = None) -> dict:
+    return {
+        "n2m": N2M(checkpoint=checkpoint or f"artifacts/checkpoints/{task_name}.pt"),
         "stay": Stay(),
         "oracle": Oracle(),
         "heuristic": Heuristic(),
         "reachability": Reachability(),
     }
-    unknown = sorted(set(names) - set(configs))
-    if unknown:
-        raise ValueError(f"unknown predictors {unknown}; choose from {sorted(configs)}")
-    return {n: make_predictor(configs[n], task=task_name) for n in names}
 
 
-def run(task_name: str, predictors: list[str], trials: int, seed: int, policy: str) -> dict:
-    from n2m_drake.policies.rollout import StartPose, build_rollout, rollout
-    from n2m_drake.policies.trials import PolicySpec, make_policy, wilson_interval
-    from n2m_drake.predictors.base import Observation
-    from n2m_drake.run_sequence import navigation_end_pose
-    from n2m_drake.tasks import make_task
+@dataclass(frozen=True)
+class RepositionTrial:
+    index: int
+    task: str
+    seed: int
+    predictors: tuple[str, ...]
+    policy: PolicySpec
+    checkpoint: str | None = None
 
-    task = make_task(task_name)
-    spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(repo_path(policy)))
-    manipulation = make_policy(spec, task)
-    chosen = make_predictors(predictors, task_name)
-    rows = []
-    t0 = time.perf_counter()
-    for i in range(trials):
-        trial_seed = seed * 1_000_000 + i
-        station, _, diagram = build_rollout(task, task.make_expert(None), trial_seed)
-        context = diagram.CreateDefaultContext()
-        nav = navigation_end_pose(station, context, task, trial_seed)
-        station.set_base_pose(context, nav)
-        observation = Observation(
-            station.capture_cloud(context),
-            nav,
-            p_WTarget=task.target_position(station, context),
-            X_WRef_cheat=task.reference_poses(station, context),
-        )
-        row = {"trial": i, "seed": trial_seed, "navigation_pose": nav.tolist()}
-        for name, predictor in chosen.items():
-            prediction = predictor.predict(observation)
-            if prediction.X_WB is None:
-                row[name] = {"success": False, "reason": "no_pose", "pose": None}
-                continue
-            outcome = rollout(
-                task, manipulation, StartPose(world=tuple(prediction.X_WB)), trial_seed
-            )
-            row[name] = {
-                "success": bool(outcome.success),
-                "reason": outcome.reason,
-                "pose": [float(v) for v in prediction.X_WB],
-                "predict_s": prediction.time_s,
-            }
-        rows.append(row)
-        print(json.dumps({k: row[k]["success"] for k in chosen} | {"trial": i}), flush=True)
+
+_CACHE: dict = {}
+
+
+def _predictor(task_name: str, name: str, checkpoint: str | None):
+    key = (task_name, name, checkpoint)
+    if key not in _CACHE:
+        config = predictor_configs(task_name, checkpoint)[name]
+        _CACHE[key] = make_predictor(config, task=task_name)
+    return _CACHE[key]
+
+
+def navigation_pose(task, station, context, seed: int, index: int) -> np.ndarray:
+    """Trial `index`'s navigation end pose, around reference pose ``index mod K``."""
+    rng = np.random.default_rng([seed, NAV_STREAM])
+    return task_area_poses(task, station, context, rng, 1, index % task.num_modes)[0]
+
+
+def run_reposition_trial(trial: RepositionTrial) -> dict:
+    """One trial in this process (see the module docstring); returns its JSON row."""
+    task = make_task(trial.task)
+    manipulation = make_policy(trial.policy, task)
+    station, _, diagram = build_rollout(task, task.make_expert(None), trial.seed)
+    context = diagram.CreateDefaultContext()
+    nav = navigation_pose(task, station, context, trial.seed, trial.index)
+    place_robot(task, station, context, nav, trial.seed)
+    references = task.reference_poses(station, context)
+    observation = Observation(
+        station.capture_cloud(context),
+        nav,
+        p_WTarget=task.target_position(station, context),
+        X_WRef_cheat=references,
+    )
+    row = {"trial": trial.index, "seed": trial.seed, "navigation_pose": nav.tolist()}
+    for name in trial.predictors:
+        prediction = _predictor(trial.task, name, trial.checkpoint).predict(observation)
+        if prediction.X_WB is None:
+            row[name] = {"success": False, "reason": "no_pose", "pose": None}
+            continue
+        pose = np.asarray(prediction.X_WB, dtype=float)
+        outcome = rollout(task, manipulation, StartPose(world=tuple(pose)), trial.seed)
+        row[name] = {
+            "success": bool(outcome.success),
+            "reason": outcome.reason,
+            "pose": pose.tolist(),
+            "mode": int(np.argmin(np.linalg.norm(references[:, :2] - pose[:2], axis=1))),
+            "dist_reference_m": float(np.min(np.linalg.norm(references[:, :2] - pose[:2], axis=1))),
+            "predict_s": prediction.time_s,
+        }
+    return row
+
+
+def summarize(rows: list[dict], predictors, num_modes: int = 1) -> dict:
+    """Per predictor: successes, trials, 95 % interval, no-pose count and (K ≥ 2) the modes
+    its poses went to."""
     summary = {}
-    for name in chosen:
-        s = sum(r[name]["success"] for r in rows)
-        lo, hi = wilson_interval(s, len(rows))
-        summary[name] = {"successes": s, "trials": len(rows), "ci95": [lo, hi]}
-    return {
+    for name in predictors:
+        results = [r[name] for r in rows if name in r]
+        s = sum(bool(r["success"]) for r in results)
+        lo, hi = wilson_interval(s, len(results))
+        entry = {
+            "successes": s,
+            "trials": len(results),
+            "success_rate": s / len(results) if results else 0.0,
+            "ci95": [lo, hi],
+            "no_pose": sum(r.get("reason") == "no_pose" for r in results),
+        }
+        if num_modes > 1:
+            modes = [r["mode"] for r in results if r.get("mode") is not None]
+            entry["mode_counts"] = np.bincount(modes, minlength=num_modes).tolist()
+        summary[name] = entry
+    return summary
+
+
+def run(
+    task_name: str,
+    predictors: list[str],
+    trials: int,
+    seed: int,
+    policy: str,
+    *,
+    checkpoint: str | None = None,
+    workers: int = 1,
+    output: Path | None = None,
+    command: str = "",
+) -> dict:
+    """Runs (or resumes, from `output`) the trials; returns the result dict."""
+    spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(repo_path(policy)))
+    check_policy(spec)
+    if "n2m" in predictors:
+        _predictor(task_name, "n2m", checkpoint)  # a bad checkpoint fails here, not in a worker
+    params = {
         "task": task_name,
         "policy": policy,
-        "summary": summary,
-        "trials": rows,
-        "wall_time_s": time.perf_counter() - t0,
+        "predictors": list(predictors),
+        "seed": seed,
+        "checkpoint": checkpoint or f"artifacts/checkpoints/{task_name}.pt",
     }
+    rows: dict[int, dict] = {}
+    if output is not None and output.is_file() and output.stat().st_size > 0:
+        previous = json.loads(output.read_text())
+        if previous.get("params") != params:
+            raise UserError(
+                f"--output: {output} holds a run with {previous.get('params')}, not {params}; "
+                "use the same parameters to resume, or another --output"
+            )
+        rows = {int(r["trial"]): r for r in previous.get("trials", [])}
+    num_modes = make_task(task_name).num_modes
+    t0 = time.perf_counter()
+
+    def result() -> dict:
+        ordered = [rows[i] for i in sorted(rows)]
+        return {
+            **params,
+            "params": params,
+            "command": command,
+            "summary": summarize(ordered, predictors, num_modes),
+            "trials": ordered,
+            "wall_time_s": time.perf_counter() - t0,
+        }
+
+    todo = iter([i for i in range(trials) if i not in rows])
+
+    def next_trial(in_flight: int) -> RepositionTrial | None:
+        i = next(todo, None)
+        if i is None:
+            return None
+        return RepositionTrial(
+            i, task_name, seed * 1_000_000 + i, tuple(predictors), spec, checkpoint
+        )
+
+    def on_row(trial: RepositionTrial, row: dict) -> None:
+        rows[trial.index] = row
+        if output is not None:
+            write_json(output, result())
+        print(json.dumps({k: row[k]["success"] for k in predictors} | {"trial": trial.index}))
+
+    run_pool(run_reposition_trial, next_trial, on_row, workers=workers, initializer=worker_init)
+    return result()
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m n2m_drake.experiments.reposition", description=__doc__
+        prog="python -m n2m_drake.experiments.reposition",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--task", required=True, choices=task_names())
     parser.add_argument(
         "--predictors", nargs="+", choices=PREDICTORS, default=["n2m", "stay", "oracle"]
     )
     parser.add_argument("--trials", type=positive_int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed", type=int, default=DEFAULT_SEED, help="base seed (scenes unseen in training)"
+    )
     parser.add_argument(
         "--policy", help="expert or a checkpoint (default artifacts/policies/<task>/cnn.pt)"
     )
+    parser.add_argument(
+        "--checkpoint", help="N2M checkpoint (default artifacts/checkpoints/<task>.pt)"
+    )
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--output", type=Path, required=True)
     args = parser.parse_args(argv)
     check_output_file(args.output)
     policy = args.policy or f"artifacts/policies/{args.task}/cnn.pt"
-    result = run(args.task, args.predictors, args.trials, args.seed, policy)
     given = sys.argv[1:] if argv is None else argv
-    result["command"] = "python -m n2m_drake.experiments.reposition " + " ".join(given)
+    result = run(
+        args.task,
+        args.predictors,
+        args.trials,
+        args.seed,
+        policy,
+        checkpoint=args.checkpoint,
+        workers=args.workers,
+        output=args.output,
+        command="python -m n2m_drake.experiments.reposition " + " ".join(map(str, given)),
+    )
     write_json(args.output, result)
     print(json.dumps(result["summary"], indent=2))
     return 0
