@@ -58,7 +58,12 @@ from n2m_drake.cli import (
 )
 from n2m_drake.cpu import cpu_info, native_bf16
 from n2m_drake.n2m.data.augment import AugmentConfig
-from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader, one_thread_beside_workers
+from n2m_drake.n2m.data.dataset import (
+    EpochSampler,
+    N2MDataset,
+    make_dataloader,
+    one_thread_beside_workers,
+)
 from n2m_drake.n2m.data.render import RenderParams
 from n2m_drake.n2m.data.rollouts import read_manifest
 from n2m_drake.n2m.encoders import ENCODER_REGISTRY, encoder_config
@@ -336,19 +341,20 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
         f"{planned_epochs} epochs planned -> {run_dir}",
         flush=True,
     )
+    # One loader for the whole run: persistent workers, the epoch carried by the sampler.
+    sampler = EpochSampler(len(train_ds), items_per_epoch, seed=config.seed)
+    loader = make_dataloader(
+        train_ds,
+        batch_size=config.batch_size,
+        num_workers=config.num_workers,
+        drop_last=items_per_epoch >= config.batch_size,
+        collate_fn=collate_fn,
+        sampler=sampler,
+    )
     epoch = start_epoch
     while epoch < planned_epochs:
         t0 = time.perf_counter()
-        train_ds.set_epoch(epoch)
-        loader = make_dataloader(
-            train_ds,
-            batch_size=config.batch_size,
-            shuffle=True,
-            num_workers=config.num_workers,
-            seed=config.seed * 1_000_003 + epoch,
-            drop_last=len(train_ds) >= config.batch_size,
-            collate_fn=collate_fn,
-        )
+        sampler.set_epoch(epoch)
         batches = (to_batch(c) for c in itertools.islice(loader, steps_per_epoch))
         if progress:
             batches = tqdm(batches, total=steps_per_epoch, desc=f"epoch {epoch}", leave=False)

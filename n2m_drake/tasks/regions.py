@@ -29,7 +29,10 @@ class Region:
 COLLECTION = Region("collection", side_m=0.4, yaw_deg=15.0)
 REACHABILITY = Region("reachability", side_m=1.0, yaw_deg=30.0, radius_m=1.0)
 TASK_AREA = Region("task_area", side_m=2.0, yaw_deg=30.0)
-REGIONS = {r.name: r for r in (COLLECTION, REACHABILITY, TASK_AREA)}
+# Where a policy with a realistic basin should still succeed: the paper's policies succeeded
+# in 20 of 26 attempts over this square around the demonstrations' pose.
+BASIN = Region("basin", side_m=0.2, yaw_deg=10.0)
+REGIONS = {r.name: r for r in (COLLECTION, REACHABILITY, TASK_AREA, BASIN)}
 
 
 def sample_region(

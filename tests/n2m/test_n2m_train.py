@@ -39,9 +39,9 @@ def small_config(data, **overrides) -> train_module.RunConfig:
 
 
 def test_debug_cli_writes_a_complete_run_dir(tmp_path, rollout_factory):
-    rollout_factory(tmp_path / "data", 4)
+    rollout_factory(tmp_path / "data", 4, task="pick")  # synthetic scenes, labelled pick
     run_dir = train_module.main(
-        ["--task", "synthetic", "--data", str(tmp_path / "data"), "--num_components", "1",
+        ["--task", "pick", "--data", str(tmp_path / "data"), "--num_components", "1",
          "--output_dir", str(tmp_path / "runs"), "--debug", "--no_progress"]
     )  # fmt: skip
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -54,7 +54,7 @@ def test_debug_cli_writes_a_complete_run_dir(tmp_path, rollout_factory):
     assert machine["torch_cpu_capability"] and machine["cpu_model"]
     assert json.loads(json.dumps(train_module.RunConfig.from_dict(config).to_dict())) == config
     best = load_checkpoint(run_dir / "checkpoint_best.pt")
-    assert best.extra["task"] == "synthetic"
+    assert best.extra["task"] == "pick"
     assert best.extra["val_nll"] == pytest.approx(metrics["best_val_nll"])
 
 

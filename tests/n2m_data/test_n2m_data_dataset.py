@@ -169,3 +169,17 @@ def test_one_thread_beside_workers_restores_the_thread_count():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_epoch_sampler_carries_the_epoch_and_is_seeded():
+    from n2m_drake.n2m.data.dataset import EpochSampler
+
+    sampler = EpochSampler(100, 30, seed=4)
+    sampler.set_epoch(2)
+    first = list(sampler)
+    assert len(first) == len(sampler) == 30
+    assert {e for e, _ in first} == {2} and len({i for _, i in first}) == 30
+    assert list(sampler) == first  # the same (seed, epoch): the same draw
+    sampler.set_epoch(3)
+    assert [i for _, i in sampler] != [i for _, i in first]
+    assert len(list(EpochSampler(10, None, seed=0))) == 10

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from n2m_drake.n2m.data.augment import (
     AugmentConfig,
@@ -55,6 +55,7 @@ from n2m_drake.runs import write_atomic
 
 VIEW_STREAM = 21
 SAMPLE_STREAM = 22
+EPOCH_SAMPLER_STREAM = 24
 SPLITS = ("train", "val", "all")
 OUTCOMES = ("success", "failure", "any")
 # Config fields that decide the viewpoint selection (the rest only affect samples).
@@ -149,12 +150,15 @@ class N2MDataset(Dataset):
     def __len__(self) -> int:
         return len(self._items)
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, i: int | tuple[int, int]) -> dict:
+        """Item `i` of the current epoch, or of epoch e for ``i = (e, item)`` (what an
+        `EpochSampler` yields, so persistent loader workers need no `set_epoch`)."""
+        epoch, i = (self.epoch, i) if not isinstance(i, tuple) else i
         r, k = self._items[i]
         rollout = self.rollouts[r]
         pose = self.views[r].poses_WB[k]
         rendered = self._renderer(r).render(pose[None])
-        rng = np.random.default_rng([self.config.seed, rollout.index, k, self.epoch, SAMPLE_STREAM])
+        rng = np.random.default_rng([self.config.seed, rollout.index, k, epoch, SAMPLE_STREAM])
         sample = make_sample(
             rollout.cloud,
             rendered.indices[0],
@@ -237,6 +241,34 @@ class N2MDataset(Dataset):
         write_atomic(self.cache_dir / key, buffer.getvalue())
 
 
+class EpochSampler(Sampler):
+    """Yields ``(epoch, item)`` pairs: each epoch a seeded random subset of `num_items` of the
+    `size` items (all of them by default), in random order.
+
+    The epoch travels with every index, so one DataLoader with persistent workers serves the
+    whole run: no worker restart (~0.6 s to the first batch) nor per-rollout renderer rebuild
+    per epoch. Call `set_epoch` before iterating; the same (seed, epoch) gives the same order,
+    so a resumed run draws what an uninterrupted one would.
+    """
+
+    def __init__(self, size: int, num_items: int | None = None, seed: int = 0) -> None:
+        self.size = int(size)
+        self.num_items = self.size if num_items is None else min(int(num_items), self.size)
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.num_items
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        rng = np.random.default_rng([self.seed, self.epoch, EPOCH_SAMPLER_STREAM])
+        for i in rng.permutation(self.size)[: self.num_items]:
+            yield (self.epoch, int(i))
+
+
 def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
@@ -268,19 +300,23 @@ def make_dataloader(
     seed: int = 0,
     drop_last: bool = False,
     collate_fn=None,
+    sampler: EpochSampler | None = None,
 ) -> DataLoader:
-    """A DataLoader over `dataset` with a seeded shuffle and one torch thread per worker.
-    Workers are not persistent, so each epoch's workers see `dataset.set_epoch`. `collate_fn`
+    """A DataLoader over `dataset` with one torch thread per worker. With an `EpochSampler`
+    its workers are persistent (the sampler carries the epoch; `shuffle`/`seed` unused);
+    otherwise a seeded shuffle and fresh workers, which see `dataset.set_epoch`. `collate_fn`
     (picklable) turns a list of items into a batch (default: torch's default collation)."""
     generator = torch.Generator()
     generator.manual_seed(seed)
     return DataLoader(
         dataset,
         batch_size=batch_size,
-        shuffle=shuffle,
+        shuffle=shuffle if sampler is None else False,
+        sampler=sampler,
         num_workers=num_workers,
         generator=generator,
         worker_init_fn=_worker_init if num_workers > 0 else None,
         drop_last=drop_last,
         collate_fn=collate_fn,
+        persistent_workers=sampler is not None and num_workers > 0,
     )
