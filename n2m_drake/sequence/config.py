@@ -49,10 +49,13 @@ class SequenceConfig:
         settle_s: the base rests this long at the end of a planned trajectory.
         nav_pose_tries: navigation end poses drawn (each planned to) before NAVIGATE fails.
         replan_on_change: during REPOSITION, re-capture the head camera's view every
-            ``replan_period_s``; when the scene changed (``change_fraction`` of the cloud's
-            occupied cells near the target differ), predict and plan again.
+            ``replan_period_s``; when the scene changed — at least ``change_points`` points
+            within 1 m of the target appeared or vanished (a view saw past where the other
+            has a point, by more than ``change_margin_m``: `sequence.core.scene_changes`) —
+            predict and plan again.
         replan_period_s: see ``replan_on_change``.
-        change_fraction: see ``replan_on_change``.
+        change_points: see ``replan_on_change``.
+        change_margin_m: see ``replan_on_change``.
         arm_return_rate_radps: joint speed at which the arm goes back to its home
             configuration between stages (before the base moves).
         held_object_radius_m: head-camera points within this distance of the gripper are the
@@ -69,7 +72,8 @@ class SequenceConfig:
     nav_pose_tries: int = 5
     replan_on_change: bool = False
     replan_period_s: float = 0.5
-    change_fraction: float = 0.2
+    change_points: int = 50
+    change_margin_m: float = 0.05
     arm_return_rate_radps: float = 0.8
     held_object_radius_m: float = 0.2
     period_s: float = 0.1
@@ -128,6 +132,6 @@ def sequence_problems(scenario, known_tasks) -> list[tuple[str, str]]:
         problems.append(("sequence.manipulate_timeout_s", "must be >= 0 (0: the task's own)"))
     if seq.nav_pose_tries < 1:
         problems.append(("sequence.nav_pose_tries", "must be at least 1"))
-    if not 0 < seq.change_fraction <= 1:
-        problems.append(("sequence.change_fraction", "must lie in (0, 1]"))
+    if seq.change_points < 1 or not seq.change_margin_m > 0:
+        problems.append(("sequence.change_points", "change_points >= 1, change_margin_m > 0"))
     return problems

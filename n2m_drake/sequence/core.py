@@ -7,8 +7,10 @@ import enum
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import minimum_filter
 
-from n2m_drake.perception.cloud import PointCloudXYZRGB
+from n2m_drake.perception.camera import CameraIntrinsics
+from n2m_drake.perception.cloud import PointCloudXYZRGB, project_points_to_pixels
 from n2m_drake.perception.occupancy import OccupancyGrid
 from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
 
@@ -50,6 +52,7 @@ class StageRecord:
     base_error_m: float | None = None
     plans: list = field(default_factory=list)
     predictions: int = 0
+    replans: int = 0
     base_motion_checks: int = 0
     base_motion_contacts: int = 0
     first_contact: str | None = None
@@ -108,24 +111,52 @@ def sample_navigation_pose(
         return None
 
 
-def occupied_cells_near(
-    cloud: PointCloudXYZRGB, p_W: np.ndarray, radius_m: float, resolution_m: float = 0.02
-) -> set[tuple[int, int]]:
-    """The occupied 2 cm cells (world lattice, points 5 cm – 2 m high) within `radius_m`
-    of p_W in xy."""
-    xyz = np.asarray(cloud.xyz).reshape(-1, 3)
-    keep = np.isfinite(xyz).all(axis=1) & (xyz[:, 2] >= 0.05) & (xyz[:, 2] <= 2.0)
-    xyz = xyz[keep]
-    xyz = xyz[np.hypot(xyz[:, 0] - p_W[0], xyz[:, 1] - p_W[1]) <= radius_m]
-    ij = np.floor(xyz[:, :2] / resolution_m).astype(np.int64)
-    return set(map(tuple, np.unique(ij, axis=0)))
+@dataclass
+class DepthView:
+    """One head-camera capture kept for change detection: the z-depth image (m; inf beyond
+    range, 0 below it), the world→camera transform and the intrinsics."""
+
+    depth: np.ndarray
+    X_CW: np.ndarray
+    intrinsics: CameraIntrinsics
+
+    def seen_through(self, xyz_W: np.ndarray, margin_m: float) -> np.ndarray:
+        """(N,) bool: this view looked *past* each point — the depth along the point's ray,
+        even the nearest of the 3 × 3 pixels around it (edges), lies more than `margin_m`
+        beyond it — so the point was not there when this view was taken."""
+        xyz = np.asarray(xyz_W, dtype=np.float64).reshape(-1, 3)
+        p_C = xyz @ self.X_CW[:3, :3].T + self.X_CW[:3, 3]
+        uv, in_image = project_points_to_pixels(p_C, self.intrinsics)
+        depth = np.where(np.isfinite(self.depth), self.depth, 1e3)
+        nearest = minimum_filter(depth, size=3, mode="nearest")
+        beyond = np.zeros(len(xyz), dtype=bool)
+        d = nearest[uv[in_image, 1], uv[in_image, 0]]
+        beyond[in_image] = d > p_C[in_image, 2] + margin_m
+        return beyond
 
 
-def scene_change(before: set, after: set) -> float:
-    """Fraction of the occupied cells (union) that differ between two views; 0 for two
-    empty views."""
-    union = before | after
-    return len(before ^ after) / len(union) if union else 0.0
+def scene_changes(
+    before: DepthView,
+    cloud_before: np.ndarray,
+    after: DepthView,
+    cloud_after: np.ndarray,
+    margin_m: float = 0.05,
+) -> int:
+    """Points that appeared (in the later cloud, seen through by the earlier view) plus points
+    that vanished (in the earlier cloud, seen through by the later view). A static scene gives
+    ~0 from any two viewpoints: a real surface occludes every ray that reaches it, so no view
+    sees past it; a new viewpoint only adds points the earlier one did not look at."""
+    appeared = before.seen_through(cloud_after, margin_m).sum()
+    vanished = after.seen_through(cloud_before, margin_m).sum()
+    return int(appeared + vanished)
+
+
+def points_near(cloud: PointCloudXYZRGB, p_W: np.ndarray, radius_m: float) -> np.ndarray:
+    """The cloud's finite points above the floor (z ≥ 5 cm) within `radius_m` of p_W in xy."""
+    xyz = np.asarray(cloud.xyz, dtype=np.float64).reshape(-1, 3)
+    keep = np.isfinite(xyz).all(axis=1) & (xyz[:, 2] >= 0.05)
+    keep &= np.hypot(xyz[:, 0] - p_W[0], xyz[:, 1] - p_W[1]) <= radius_m
+    return xyz[keep]
 
 
 def robot_scene_contact(contact_results, plant, robot_bodies: set, allowed: set) -> str | None:

@@ -30,13 +30,14 @@ from n2m_drake.predictors.base import PosePrediction
 from n2m_drake.sequence.config import SequenceConfig
 from n2m_drake.sequence.core import (
     TERMINAL,
+    DepthView,
     Mode,
     SceneMap,
     StageRecord,
-    occupied_cells_near,
+    points_near,
     robot_scene_contact,
     sample_navigation_pose,
-    scene_change,
+    scene_changes,
 )
 from n2m_drake.tasks.base import MANIPULATING_BODIES
 
@@ -64,7 +65,8 @@ class SequenceState:
     trajectory_t0: float = 0.0
     hold_pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
     target_pose: np.ndarray | None = None
-    view_cells: set = field(default_factory=set)
+    view: DepthView | None = None
+    view_points: np.ndarray | None = None
     last_view_t: float = 0.0
 
 
@@ -191,7 +193,10 @@ class Sequencer(LeafSystem):
         return [r.to_dict() for r in self._seq(context).records]
 
     def set_start(self, context, X_WB) -> None:
-        """Holds the base command at X_WB until the first plan (call after placing the base)."""
+        """Starts a run: holds the base command at X_WB until the first plan (call after
+        placing the base) and forgets the map of any earlier run of this diagram."""
+        self.scene_map = SceneMap(held_radius_m=self.config.held_object_radius_m)
+        self._checker, self._checker_version, self._monitor = None, -1, None
         seq = copy.deepcopy(self._seq(context))
         seq.hold_pose = np.asarray(X_WB, float).copy()
         context.SetAbstractState(int(self._xa), seq)
@@ -349,18 +354,29 @@ class Sequencer(LeafSystem):
             reason = result.reason
         return self._fail(seq, k, Mode.NAVIGATE, reason)
 
-    def _view(self, seq, k: int):
-        """Captures the head camera's view now; it joins the map and is remembered (the
-        occupied cells near the target) for change detection."""
-        cloud = self.station.capture_cloud(self._scratch)
+    def _view(self, k: int) -> tuple[DepthView, np.ndarray]:
+        """Captures the head camera now: the cloud joins the map; returns the capture's
+        DepthView and its points near the stage target, for change detection."""
+        station = self.station
+        sensor_context = station.camera.GetMyContextFromRoot(self._scratch)
+        depth = station.camera.depth_image_32F_output_port().Eval(sensor_context)
+        X_WB = station.camera.body_pose_in_world_output_port().Eval(sensor_context)
+        cloud = station.point_cloud_system.cloud_from_images(
+            depth=depth,
+            rgba=station.camera.color_image_output_port().Eval(sensor_context),
+            label=station.camera.label_image_output_port().Eval(sensor_context),
+            X_WB=X_WB,
+        )
         self.scene_map.add(cloud, self._gripper_W())
-        p_target = self.stages[k].task.target_position(self.station, self._scratch)
-        return occupied_cells_near(cloud, p_target, CHANGE_RADIUS_M)
+        X_CW = (X_WB @ station.X_BC).inverse().GetAsMatrix4()
+        view = DepthView(np.array(depth.data)[..., 0], X_CW, station.intrinsics)
+        p_target = self.stages[k].task.target_position(station, self._scratch)
+        return view, points_near(cloud, p_target, CHANGE_RADIUS_M)
 
     def _perceive(self, context, seq, k, t, dt):
         rec = seq.records[k]
         wall = time.perf_counter()
-        seq.view_cells, seq.last_view_t = self._view(seq, k), t
+        (seq.view, seq.view_points), seq.last_view_t = self._view(k), t
         rec.wall_s["perceive"] = time.perf_counter() - wall
         return Mode.PREDICT, k
 
@@ -382,11 +398,12 @@ class Sequencer(LeafSystem):
         rec = seq.records[k]
         cfg = self.config
         if cfg.replan_on_change and t - seq.last_view_t >= cfg.replan_period_s:
-            before = seq.view_cells
-            after = self._view(seq, k)
+            view, points = self._view(k)
             seq.last_view_t = t
-            if scene_change(before, after) > cfg.change_fraction:
-                seq.view_cells = after
+            changes = scene_changes(seq.view, seq.view_points, view, points, cfg.change_margin_m)
+            if changes >= cfg.change_points:
+                rec.replans += 1
+                seq.view, seq.view_points = view, points
                 return Mode.PREDICT, k
         done = self._follow(context, seq, k, Mode.REPOSITION, t, dt, cfg.reposition_timeout_s)
         if isinstance(done, tuple):
