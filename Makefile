@@ -5,8 +5,10 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.setup-stamp
-# open3d needs libusb; headless RenderEngineVtk needs EGL + Mesa; tcmalloc speeds up torch.
-APT_PACKAGES := libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri libtcmalloc-minimal4
+# open3d needs libusb; headless RenderEngineVtk needs EGL + Mesa; tcmalloc speeds up torch;
+# the Meshcat HTML test opens the recording in headless Chromium.
+APT_PACKAGES := libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri libtcmalloc-minimal4 \
+  chromium-headless-shell
 TCMALLOC := /usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
