@@ -53,3 +53,44 @@ def test_check_mode_flags_an_out_of_date_readme(tmp_path, monkeypatch):
     assert report.main(["--readme", str(readme)]) == 0
     assert readme.read_text() == f"intro\n{report.BEGIN}\nfresh\n{report.END}\nend\n"
     assert report.main(["--readme", str(readme), "--check"]) == 0
+
+
+def _checkpoint(root, task, summary):
+    base = root / "artifacts" / "checkpoints" / task
+    base.parent.mkdir(parents=True, exist_ok=True)
+    base.with_suffix(".pt").write_bytes(b"")
+    _write(base.with_suffix(".metrics.json"),
+           {"train_rollouts": [0, 1, 2], "val_rollouts": [3], "epochs_done": 5,
+            "train_seconds": 300.0, "command": f"train {task}"})  # fmt: skip
+    _write(base.with_suffix(".eval.json"), {"summary": {"task": task, **summary}})
+
+
+def test_n2m_table_reports_real_captures_and_labels_rendered_ones(tmp_path):
+    common = {"nll_mean": -1.5, "n2m_dist_nearest_success_m_median": 0.04,
+              "n2m_yaw_to_nearest_success_deg_median": 5.0, "n2m_dist_label_m_median": 0.11,
+              "reference_dist_label_m_median": 0.07, "collision_free_fraction": 1.0}  # fmt: skip
+    real = {**common, "input": "real head-camera captures at navigation poses",
+            "n2m_yaw_to_label_deg_median": 6.0, "rendered_nll_mean": -2.5,
+            "rendered_n2m_dist_label_m_median": 0.08, "render_gap_m_median": 0.123,
+            "render_gap_deg_median": 4.0, "capture_shift_prediction_m_median": 0.021}  # fmt: skip
+    _checkpoint(tmp_path, "pick", real)
+    _checkpoint(tmp_path, "drop", common)  # an older, re-rendered-only evaluation
+    lines = report.n2m_table(tmp_path)
+    pick = next(line for line in lines if line.startswith("| pick |"))
+    assert "| -1.50 |" in pick and "0.123 m, 4.0°" in pick and "| 0.021 m |" in pick
+    drop = next(line for line in lines if line.startswith("| drop |"))
+    rendered_header = next(i for i, line in enumerate(lines) if "re-rendered views" in line)
+    assert lines.index(drop) > rendered_header > lines.index(pick)
+
+
+def test_reposition_table_gives_the_ratio_to_the_oracle_and_modes(tmp_path):
+    summary = {"n2m": {"successes": 8, "trials": 10, "ci95": [0.5, 0.95], "mode_counts": [4, 6]},
+               "oracle": {"successes": 10, "trials": 10, "ci95": [0.7, 1.0],
+                          "mode_counts": [5, 5]}}  # fmt: skip
+    _write(
+        tmp_path / "artifacts/reposition/close_drawer.json",
+        {"task": "close_drawer", "policy": "cnn", "summary": summary, "command": "c"},
+    )
+    lines = report.reposition_table(tmp_path)
+    assert "| n2m | 8/10 | 0.50–0.95 | 0.80 | [4, 6] |" in lines
+    assert "| oracle | 10/10 | 0.70–1.00 | 1.00 | [5, 5] |" in lines

@@ -67,19 +67,30 @@ def bench_table(bench: dict | None) -> list[str]:
 
 
 def policy_table(root: Path) -> list[str]:
+    """Each shipped policy at its reference pose and, where measured, over the basin square
+    (0.2 × 0.2 m, ±10° around the reference: `policies.evaluate --poses region:basin`)."""
     rows = []
     for path in sorted((root / "artifacts" / "policies").glob("*/*_eval_reference.json")):
+        cells = []
+        for m in (_load(path), _load(path.with_name(path.name.replace("reference", "basin")))):
+            if m is None:
+                cells.append("—")
+                continue
+            lo, hi = m["success_rate_ci95"]
+            cells.append(
+                f"{m['successes']}/{m['num_trials']} ({m['success_rate']:.2f}, "
+                f"95% CI {lo:.2f}–{hi:.2f})"
+            )
         m = _load(path)
-        lo, hi = m["success_rate_ci95"]
         rows.append(
-            f"| {m['task']} | {m['policy']} | {m['successes']}/{m['num_trials']} "
-            f"({m['success_rate']:.2f}, 95% CI {lo:.2f}–{hi:.2f}) | `{m.get('command', '')}` |"
+            f"| {m['task']} | {m['policy']} | {cells[0]} | {cells[1]} | `{m.get('command', '')}` |"
         )
     if not rows:
         return ["_No policy evaluations yet._"]
     return [
-        "| task | policy | success at the reference pose | command |",
-        "|---|---|---|---|",
+        "| task | policy | success at the reference pose | over the basin square "
+        "(0.2 × 0.2 m, ±10°) | command |",
+        "|---|---|---|---|---|",
         *rows,
     ]
 
@@ -107,47 +118,88 @@ def success_map_lines(root: Path) -> list[str]:
     return lines or ["_No success maps yet._"]
 
 
+def _real_row(e: dict, train: dict) -> str:
+    return (
+        f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
+        f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
+        f"{e['nll_mean']:.2f} | "
+        f"{e['n2m_dist_label_m_median']:.3f} m, {e['n2m_yaw_to_label_deg_median']:.1f}° "
+        f"({e['reference_dist_label_m_median']:.3f} m) | "
+        f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
+        f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+        f"{e['rendered_nll_mean']:.2f} | {e['rendered_n2m_dist_label_m_median']:.3f} m | "
+        f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° | "
+        f"{_fmt(e.get('capture_shift_prediction_m_median'), 3, ' m')} | "
+        f"{e['collision_free_fraction']:.2f} |"
+    )
+
+
+def _fmt(value, digits: int, unit: str = "") -> str:
+    return "—" if value is None else f"{value:.{digits}f}{unit}"
+
+
+def _rendered_row(e: dict, train: dict) -> str:
+    return (
+        f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
+        f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
+        f"{e['nll_mean']:.2f} | "
+        f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
+        f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+        f"{e['n2m_dist_label_m_median']:.3f} m ({e['reference_dist_label_m_median']:.3f} m) | "
+        f"{e['collision_free_fraction']:.2f} |"
+    )
+
+
 def n2m_table(root: Path) -> list[str]:
     """Shipped N2M checkpoints: training (``<task>.metrics.json``) and held-out evaluation
-    (``<task>.eval.json``, `n2m.evaluate`)."""
-    rows, commands = [], []
+    (``<task>.eval.json``, `n2m.evaluate`): from real head-camera captures where the
+    evaluation has them, else (older evaluations) from re-rendered views, labelled as such."""
+    real, rendered, commands = [], [], []
     for path in sorted((root / "artifacts" / "checkpoints").glob("*.pt")):
         train, ev = _load(path.with_suffix(".metrics.json")), _load(path.with_suffix(".eval.json"))
         if not train or not ev:
             continue
         e = ev["summary"]
-        rows.append(
-            f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
-            f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
-            f"{e['nll_mean']:.2f} | "
-            f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
-            f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
-            f"{e['n2m_dist_label_m_median']:.3f} m ({e['reference_dist_label_m_median']:.3f} m) | "
-            f"{e['view_dist_nearest_success_m_median']:.3f} m, "
-            f"{e['view_yaw_to_nearest_success_deg_median']:.1f}° | "
-            f"{e['reference_dist_nearest_success_m_median']:.3f} m | "
-            f"{e['collision_free_fraction']:.2f} |"
-        )
+        if str(e.get("input", "")).startswith("real"):
+            real.append(_real_row(e, train))
+        else:
+            rendered.append(_rendered_row(e, train))
         commands += [f"- {e['task']}: `{train.get('command', '')}`; `{e.get('command', '')}`"]
-    if not rows:
+    if not real and not rendered:
         return ["_No N2M checkpoints yet._"]
-    return [
-        "Held-out rollouts (validation split, never trained on), 10 augmentation viewpoints each,",
-        "through the full inference pipeline. Distances are to the nearest successful start pose",
-        "of the task's rollouts, in the task frame, or to the held-out rollout's own successful",
-        "start pose (median over predictions). With many successes spread over the policy's",
-        "basin the nearest one is close to almost any pose inside it; the own-label distance,",
-        "next to the reference pose's, shows how precisely N2M places the base.",
-        "",
-        "| task | rollouts train / held out | epochs (time) | held-out NLL | N2M pose → "
-        "nearest success | N2M pose → its own label (reference pose → label) | "
-        "no repositioning → nearest success | reference pose → nearest success | "
-        "collision-free |",
-        "|---|---|---|---|---|---|---|---|---|",
-        *rows,
-        "",
-        *commands,
-    ]
+    lines = []
+    if real:
+        lines += [
+            "Held-out rollouts (validation split, never trained on), each in its own scene with",
+            "the robot at 10 seeded navigation poses: the **real head-camera capture** there goes",
+            "through the full inference pipeline (what runs in the sequence). Beside it, the same",
+            "poses' views re-rendered from the stitched cloud (the training input), their",
+            "prediction gap, and the capture-pose check (the same scene captured 0.3 m to either",
+            "side: how far the predicted pose moves). Distances are medians, in the task frame;",
+            "the own-label distance, next to the reference pose's, shows how precisely N2M places",
+            "the base.",
+            "",
+            "| task | rollouts train / held out | epochs (time) | NLL (real) | N2M pose → "
+            "own label (reference → label) | N2M pose → nearest success | NLL (re-rendered) | "
+            "re-rendered: N2M → own label | real vs re-rendered prediction | capture shift "
+            "0.3 m → prediction moves | collision-free |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+            *real,
+            "",
+        ]
+    if rendered:
+        lines += [
+            "Older evaluations, from **re-rendered views** of the stitched cloud only (the",
+            "training input, not what the robot sees; superseded once re-evaluated):",
+            "",
+            "| task | rollouts train / held out | epochs (time) | NLL (re-rendered) | N2M pose → "
+            "nearest success | N2M pose → its own label (reference pose → label) | "
+            "collision-free |",
+            "|---|---|---|---|---|---|---|",
+            *rendered,
+            "",
+        ]
+    return [*lines, *commands]
 
 
 def _pretraining_metrics(root: Path, encoder: str) -> dict | None:
@@ -211,10 +263,24 @@ def reposition_table(root: Path) -> list[str]:
     for path in sorted((root / "artifacts" / "reposition").glob("*.json")):
         m = _load(path)
         lines += [f"**{m['task']}** ({m['policy']}) — `{m.get('command', '')}`", ""]
-        lines += ["| predictor | successes | 95% CI |", "|---|---|---|"]
+        oracle = m["summary"].get("oracle")
+        modes = any("mode_counts" in r for r in m["summary"].values())
+        lines += [
+            "| predictor | successes | 95% CI | × oracle |"
+            + (" poses per mode |" if modes else ""),
+            "|---|---|---|---|" + ("---|" if modes else ""),
+        ]
         for name, r in m["summary"].items():
             lo, hi = r["ci95"]
-            lines.append(f"| {name} | {r['successes']}/{r['trials']} | {lo:.2f}–{hi:.2f} |")
+            ratio = (
+                f"{r['successes'] / oracle['successes']:.2f}"
+                if oracle and oracle["successes"]
+                else "—"
+            )
+            row = f"| {name} | {r['successes']}/{r['trials']} | {lo:.2f}–{hi:.2f} | {ratio} |"
+            if modes:
+                row += f" {r.get('mode_counts', '—')} |"
+            lines.append(row)
         lines.append("")
     return lines or ["_No reposition trials yet._"]
 
