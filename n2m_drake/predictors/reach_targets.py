@@ -28,13 +28,19 @@ PRE_GRASP_ABOVE_M = 0.10
 # its centre 0.55 m above the floor; the expert pushes at tasks.close_drawer.PUSH_Z_M.
 HANDLE_PROUD_M = 0.03
 DRAWER_HANDLE_Z_M = 0.55
+# The drawer front: 0.55 m wide, z 0.425-0.675 m (0.125 m either side of the handle).
+DRAWER_FRONT_HALF_WIDTH_M = 0.275
 # Drop: the bin (models/scene/trash_bin.sdf) is 0.36 m wide and 0.40 m tall; release the
 # held box (its bottom ~8 cm below the TCP) this far above the rim.
 BIN_HALF_WIDTH_M = 0.18
 BIN_HEIGHT_M = 0.40
 RELEASE_ABOVE_RIM_M = 0.15
-# Close door (provisional: tasks/close_door.py is not written yet): push this far.
-DOOR_PUSH_M = 0.15
+# Close door (models/scene/cabinet.sdf): in the door frame D (on the hinge axis, x the front
+# face's normal, y along the door toward the handle) the handle stands at this point, and the
+# 2 cm panel is the box (centre, half extents) behind the front face.
+HANDLE_IN_DOOR_M = np.array([0.03, 0.54, 0.55])
+DOOR_PANEL_CENTRE_M = np.array([-0.01, 0.30, 0.40])
+DOOR_PANEL_HALF_M = np.array([0.01, 0.30, 0.395])
 
 
 @dataclass(frozen=True)
@@ -88,6 +94,9 @@ class ReachTargets:
         approach_W: horizontal unit vector from the target toward the side the robot stands on.
         standoff_m: the reachability region is centred this far from the target along
             ``approach_W`` (where the task's reference pose stands).
+        object_swept: the object is swept away ahead of the hand (the drawer slides in, the
+            door swings shut in front of the fist): the Drake cross-check, which sees it only
+            where it starts, filters it against the whole arm rather than only the hand.
     """
 
     task: str
@@ -96,6 +105,7 @@ class ReachTargets:
     object_bodies: tuple[str, ...]
     approach_W: np.ndarray
     standoff_m: float
+    object_swept: bool = False
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -214,12 +224,15 @@ def pick_targets(p_WTarget, cloud=None, X_WB_now=None) -> ReachTargets:
 def close_drawer_targets(p_WTarget, cloud=None, X_WB_now=None) -> ReachTargets:
     """Fist approach and push of the drawer (``p_WTarget`` = handle centre), as the expert
     does: below the handle, off centre toward the robot, from the open front (opening
-    unknown: the middle of the reset range) to just past closed. The front is assumed to
-    face the robot's current position."""
+    unknown: the middle of the reset range) to just past closed. The front's normal comes
+    from the drawer front in the cloud (else the front is assumed to face the robot's
+    current position)."""
     from n2m_drake.tasks import close_drawer as cd
 
     p = np.asarray(p_WTarget, dtype=np.float64)
     n = approach_direction(p, X_WB_now)
+    front = estimate_front_normal(cloud, p, n)
+    n = n if front is None else front
     lateral = np.array([-n[1], n[0], 0.0])
     opening = float(np.mean(cd.OPENING_RANGE_M))
     face_open = p - HANDLE_PROUD_M * n + [0.0, 0.0, cd.PUSH_Z_M - DRAWER_HANDLE_Z_M]
@@ -234,17 +247,19 @@ def close_drawer_targets(p_WTarget, cloud=None, X_WB_now=None) -> ReachTargets:
             TcpTarget("approach", approach[:3], float(approach[3]), **slide),
             TcpTarget("push", push[:3], float(push[3]), **slide),
         ),
-        # The front the fist pushes, over the slide range, the push depth and the hand height.
+        # The part of the drawer the fist pushes in: its front, whole (the hand stands above
+        # the fist, up to the front's top edge), and its sides, over the push depth.
         exclusions=(
             ExclusionBox(
-                swept_centre,
+                np.array([*swept_centre[:2], p[2]]),
                 _axes(n),
-                np.array([0.5 * opening + 0.06, cd.PUSH_MAX_Y_M + 0.10, 0.12]),
+                np.array([0.5 * opening + 0.06, DRAWER_FRONT_HALF_WIDTH_M + 0.03, 0.16]),
             ),
         ),
         object_bodies=(cd.DRAWER_BODY,),
         approach_W=n,
         standoff_m=0.5,
+        object_swept=True,
     )
 
 
@@ -283,28 +298,111 @@ def drop_targets(p_WTarget, cloud=None, X_WB_now=None, p_BHomeTcp=None) -> Reach
     )
 
 
+def _vertical_face(
+    cloud: PointCloudXYZRGB | None, p_W: np.ndarray, radius_m: float, dz_m: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(centre xy, unit long axis xy) of the cloud's points within ``radius_m`` (horizontally)
+    of ``p_W`` and ``dz_m`` of its height, when they form an elongated vertical face (at
+    least 30 points, variance ratio >= 4); else None."""
+    if cloud is None or len(cloud) == 0:
+        return None
+    xyz = cloud.xyz
+    d = xyz[:, :2] - p_W[:2]
+    dz = xyz[:, 2] - p_W[2]
+    near = (np.einsum("ij,ij->i", d, d) <= radius_m**2) & (dz > dz_m[0]) & (dz < dz_m[1])
+    if near.sum() < 30:
+        return None
+    xy = xyz[near, :2].astype(np.float64)
+    centre = xy.mean(axis=0)
+    evals, evecs = np.linalg.eigh(np.cov((xy - centre).T))
+    return (centre, evecs[:, 1]) if evals[1] >= 4.0 * evals[0] else None
+
+
+def estimate_front_normal(
+    cloud: PointCloudXYZRGB | None, p_W: np.ndarray, toward_W: np.ndarray
+) -> np.ndarray | None:
+    """Horizontal unit normal (world) of the vertical face around ``p_W`` (a handle: the
+    drawer's front), on the side of ``toward_W`` (where the robot stands); None when the
+    cloud shows no such face."""
+    face = _vertical_face(cloud, p_W, 0.25, (-0.12, 0.12))
+    if face is None:
+        return None
+    normal = np.array([face[1][1], -face[1][0], 0.0])
+    return normal if normal[:2] @ toward_W[:2] >= 0 else -normal
+
+
+def estimate_door_normal(
+    cloud: PointCloudXYZRGB | None, p_WHandle: np.ndarray
+) -> np.ndarray | None:
+    """Horizontal unit normal (world) of the door's front face, from the panel's points in
+    the cloud around the handle: the panel runs from the handle to the hinge, so the points'
+    long horizontal axis is the door and their mean lies on the hinge side (the handle is
+    6 cm from the free edge). None when there are too few points or they are not elongated."""
+    face = _vertical_face(cloud, p_WHandle, 0.3, (-0.45, 0.2))
+    if face is None:
+        return None
+    centre, along = face
+    toward_handle = float(along @ (p_WHandle[:2] - centre))
+    if abs(toward_handle) < 0.05:
+        return None
+    hinge_to_handle = along * np.sign(toward_handle)
+    return np.array([hinge_to_handle[1], -hinge_to_handle[0], 0.0])  # turned by −90°
+
+
+def _rot_z(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def close_door_targets(p_WTarget, cloud=None, X_WB_now=None) -> ReachTargets:
-    """PROVISIONAL (the close_door task module is not written yet): a fist approach and a
-    ``DOOR_PUSH_M`` push at the target's height along the direction from the robot to the
-    target."""
-    from n2m_drake.tasks.close_drawer import APPROACH_CLEARANCE_M, fist_push_target
+    """The close_door expert's keyframes (`tasks.close_door.DoorSweepExpert`), from its own
+    `door_push_target`: over the door's top edge, down to the front face short by the approach
+    clearance, then the fist on the face ``PUSH_RADIUS_M`` from the hinge, swept along the arc
+    from the open door to just past closed (``SWEEP_END_RAD``). ``p_WTarget`` is the handle;
+    the face's normal comes from the door panel in the cloud (else the face is assumed to
+    look at the robot's current position), and the opening, unknown, is the middle of the
+    reset range."""
+    from n2m_drake.tasks import close_door as cd
 
     p = np.asarray(p_WTarget, dtype=np.float64)
-    n = approach_direction(p, X_WB_now)
-    approach = fist_push_target(p, -n, 0.0, APPROACH_CLEARANCE_M)
-    push = fist_push_target(p - DOOR_PUSH_M * n, -n, 0.0, 0.0)
+    u = approach_direction(p, X_WB_now)
+    normal = estimate_door_normal(cloud, p)
+    normal = u if normal is None else normal
+    R_WD = _axes(normal)  # x: the face's normal, y: toward the handle
+    p_WH = p - R_WD @ HANDLE_IN_DOOR_M  # the door frame's origin, on the hinge axis
+    opening = float(np.mean(cd.OPENING_RANGE_RAD))
+    # The door turns about −z of the carcass frame C: R_CD = Rz(−q). door_push_target reads
+    # the carcass orientation and the hinge from its observation; here they are in world.
+    frame = {"R_BC": R_WD @ _rot_z(opening), "p_BH": p_WH}
+
+    def keyframe(name: str, angle_rad: float, clearance_m: float = 0.0) -> TcpTarget:
+        x = cd.door_push_target(frame, angle_rad, 0.0, clearance_m)
+        return TcpTarget(name, x[:3], float(x[3]))
+
+    descend = keyframe("descend", opening, cd.APPROACH_CLEARANCE_M)
+    over = TcpTarget("over", descend.p_WT * [1, 1, 0] + [0, 0, cd.OVER_DOOR_TCP_Z_M], descend.yaw_W)
+    sweep = [
+        keyframe("sweep_start", opening - cd.SWEEP_LEAD_RAD),
+        keyframe("sweep_middle", 0.5 * (opening + cd.SWEEP_END_RAD)),
+        keyframe("sweep_end", cd.SWEEP_END_RAD),
+    ]
     return ReachTargets(
         task="close_door",
-        targets=(
-            TcpTarget("approach", approach[:3], float(approach[3])),
-            TcpTarget("push", push[:3], float(push[3])),
-        ),
+        targets=(over, descend, *sweep),
+        # The open door's panel, which the fist pushes away (generous across the face: the
+        # normal may be an assumption).
         exclusions=(
-            ExclusionBox(p - 0.5 * DOOR_PUSH_M * n, _axes(n), np.array([0.14, 0.12, 0.12])),
+            ExclusionBox(
+                p_WH + R_WD @ DOOR_PANEL_CENTRE_M,
+                R_WD,
+                DOOR_PANEL_HALF_M + [0.08, 0.05, 0.05],
+            ),
         ),
-        object_bodies=("door",),
-        approach_W=n,
+        object_bodies=(cd.DOOR_BODY,),
+        approach_W=normal,
+        # The reference pose stands ~0.35 m from the handle, inside the region around here.
         standoff_m=0.55,
+        object_swept=True,
     )
 
 

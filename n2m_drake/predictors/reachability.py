@@ -572,7 +572,8 @@ def drake_cross_check(station, context, X_WB, p_BT, yaw_BT, q_arm, targets: Reac
     Pinocchio solution, and (c) the Pinocchio solution's own TCP error and minimum distance in
     Drake's geometry. Only robot-vs-scene pairs count: pairs within the robot and within the
     scene (e.g. the box on the table) are filtered, and so are the hand and fingers vs the
-    object they are meant to touch.
+    object they are meant to touch (the whole arm vs an object it sweeps away,
+    ``targets.object_swept``).
     """
     from pydrake.geometry import CollisionFilterDeclaration
     from pydrake.math import RigidTransform, RotationMatrix
@@ -604,8 +605,10 @@ def drake_cross_check(station, context, X_WB, p_BT, yaw_BT, q_arm, targets: Reac
         .ExcludeWithin(plant.CollectRegisteredGeometries(scene))
     )
     if objects:
+        touching = [b for b in robot if b.model_instance() == station.arm_instance]
         declaration.ExcludeBetween(
-            plant.CollectRegisteredGeometries(hand), plant.CollectRegisteredGeometries(objects)
+            plant.CollectRegisteredGeometries(touching if targets.object_swept else hand),
+            plant.CollectRegisteredGeometries(objects),
         )
     sg.collision_filter_manager(sg.GetMyMutableContextFromRoot(scratch)).Apply(declaration)
 
