@@ -1,8 +1,9 @@
 """One benchmark entry point: ``python -m n2m_drake.bench [--only SECTION] --output FILE.json``.
 
 Each section measures one stage and returns a flat dict of numbers; the JSON
-holds one object per section plus the machine it ran on. With ``--only`` the
-other sections already in FILE.json are kept. Speed targets live here, not in
+holds one object per section, each with the CPU it ran on (``cpu``: model, torch's
+capability, the precision chosen), plus the machine of the last run. With ``--only``
+the other sections already in FILE.json are kept. Speed targets live here, not in
 timed tests.
 """
 
@@ -201,7 +202,9 @@ def main(argv=None) -> int:
     for name in names:
         print(f"[bench] {name} ...", flush=True)
         section = SECTIONS[name]()
-        results[name] = section
+        # Each section records the CPU it ran on: with --only, sections of one file may come
+        # from different machines (bf16 native or emulated changes the N2M figures 2-5x).
+        results[name] = {**section, "cpu": cpu_info()}
         print(json.dumps({name: section}, indent=2), flush=True)
     results["machine"] = machine_info()
     write_json(args.output, results)

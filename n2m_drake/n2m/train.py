@@ -57,7 +57,7 @@ from n2m_drake.cli import (
     run_main,
 )
 from n2m_drake.cpu import cpu_info, native_bf16
-from n2m_drake.n2m.data.augment import AugmentConfig
+from n2m_drake.n2m.data.augment import VIEW_SOURCES, AugmentConfig
 from n2m_drake.n2m.data.dataset import (
     EpochSampler,
     N2MDataset,
@@ -499,6 +499,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=2,
         help="DataLoader workers (loading is the bottleneck)",
     )
+    parser.add_argument(
+        "--view_source", default="stitched", choices=VIEW_SOURCES,
+        help="training views: S re-rendered (the paper's augmentation) or the simulator's "
+        "head camera at the same viewpoints (the upper bound; n2m.data.sim_views)",
+    )  # fmt: skip
     parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--copy_to", type=Path, help="also copy the best checkpoint here")
@@ -521,6 +526,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         optim=TrainConfig(lr=args.lr, warmup_steps=2 if args.debug else 50),
         augment=AugmentConfig(
             num_viewpoints=debug.get("num_viewpoints", args.num_viewpoints),
+            view_source=args.view_source,
             rotation_half_range_deg=args.rotation_deg,
             translation_radius_m=args.translation_m,
             seed=args.seed,

@@ -20,12 +20,12 @@ from n2m_drake.tasks import make_task
 SEEDS = (11, 12)
 
 
-@pytest.fixture
-def pick_rollouts(tmp_path):
+@pytest.fixture(scope="module")
+def pick_rollouts(tmp_path_factory):
     """Two 'successful' pick rollouts in real scenes (label: the reference pose; no policy
     run, the evaluation only needs the scene, S and the label)."""
     task = make_task("pick")
-    writer = RolloutWriter(tmp_path / "data", "pick", "expert")
+    writer = RolloutWriter(tmp_path_factory.mktemp("real") / "data", "pick", "expert")
     for index, seed in enumerate(SEEDS):
         station, _, diagram = build_rollout(task, task.make_expert(None), seed)
         context = diagram.CreateDefaultContext()
@@ -86,3 +86,31 @@ def test_evaluation_feeds_the_real_capture_at_each_navigation_pose(
         assert np.isfinite(summary[key])
     assert summary["capture_shift_pairs"] >= 1
     assert summary["capture_shift_prediction_m_median"] >= 0.0
+
+
+def test_simulator_views_are_the_head_camera_at_the_kept_viewpoints(pick_rollouts, monkeypatch):
+    from n2m_drake.n2m.data import sim_views
+    from n2m_drake.n2m.data.augment import AugmentConfig
+    from n2m_drake.n2m.data.dataset import N2MDataset
+    from n2m_drake.perception.filters import voxel_downsample
+
+    config = AugmentConfig(num_viewpoints=8, view_source="simulator")
+    cache = pick_rollouts.parent / "cache"
+    dataset = N2MDataset(pick_rollouts, split="all", config=config, cache_dir=cache)
+    assert len(dataset) > 0
+    r, k = 0, 0
+    pose = dataset.views[r].poses_WB[k]
+    task = make_task("pick")
+    station, _, diagram = build_rollout(task, task.make_expert(None), SEEDS[r])
+    context = diagram.CreateDefaultContext()
+    place_robot(task, station, context, pose, SEEDS[r])
+    expected = voxel_downsample(station.capture_cloud(context), config.voxel_m)
+    view = dataset.view_cloud(r, k)
+    np.testing.assert_allclose(view.xyz, expected.xyz, atol=1e-6)
+    np.testing.assert_array_equal(view.rgb, expected.rgb)
+    item = dataset[(0, 0)]
+    assert item["cloud"].shape == (8192, 6) and np.isfinite(item["cloud"].numpy()).all()
+    # A second dataset reads the cache: nothing is captured again.
+    monkeypatch.setattr(sim_views, "capture_views", lambda *a, **k: pytest.fail("recaptured"))
+    again = N2MDataset(pick_rollouts, split="all", config=config, cache_dir=cache)
+    np.testing.assert_array_equal(again.view_cloud(r, k).xyz, view.xyz)

@@ -46,6 +46,9 @@ KEPT, COLLISION, OUT_OF_VIEW, OCCLUDED, TOO_FEW_POINTS = range(5)
 STATUS_NAMES = ("kept", "collision", "target_out_of_view", "target_occluded", "too_few_points")
 
 
+VIEW_SOURCES = ("stitched", "simulator")
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     """Every parameter of the augmentation (design §5 defaults).
@@ -71,6 +74,10 @@ class AugmentConfig:
         position_noise_m: standard deviation of the Gaussian noise on each coordinate.
         color_noise: standard deviation of the Gaussian noise on each colour channel (0–1).
         seed: seeds the dataset's draws (viewpoints, transforms, noise).
+        view_source: what a kept viewpoint's view is: ``"stitched"`` — S re-rendered by the
+            z-buffer (the paper's augmentation, the default) — or ``"simulator"`` — the head
+            camera captured at that viewpoint in the rollout's rebuilt scene
+            (`n2m.data.sim_views`: the upper bound, what the robot would really see there).
     """
 
     num_viewpoints: int = 300
@@ -91,8 +98,15 @@ class AugmentConfig:
     position_noise_m: float = 0.002
     color_noise: float = 0.02
     seed: int = 0
+    view_source: str = "stitched"
 
     def __post_init__(self) -> None:
+        if self.view_source not in VIEW_SOURCES:
+            raise ValueError(
+                f"AugmentConfig.view_source must be one of {VIEW_SOURCES}, not {self.view_source!r}"
+            )
+        if self.view_source == "simulator" and self.snap_to_pixel_rays:
+            raise ValueError("AugmentConfig: snap_to_pixel_rays applies to stitched views only")
         for name in ("num_viewpoints", "num_points"):
             if getattr(self, name) < 1:
                 raise ValueError(f"AugmentConfig.{name} must be >= 1, got {getattr(self, name)}")

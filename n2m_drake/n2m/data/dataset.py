@@ -50,7 +50,13 @@ from n2m_drake.n2m.data.augment import (
     select_viewpoints,
 )
 from n2m_drake.n2m.data.render import SceneRenderer
-from n2m_drake.n2m.data.rollouts import Rollout, RolloutFormatError, load_rollout, read_manifest
+from n2m_drake.n2m.data.rollouts import (
+    Rollout,
+    RolloutFormatError,
+    load_rollout,
+    read_manifest,
+)
+from n2m_drake.n2m.data.sim_views import SimulatorViews
 from n2m_drake.runs import write_atomic
 
 VIEW_STREAM = 21
@@ -121,6 +127,7 @@ class N2MDataset(Dataset):
         train, val = split_rollouts([e["index"] for e in entries], val_fraction, split_seed)
         chosen = {"train": train, "val": val, "all": train | val}[split]
         self.rollouts: list[Rollout] = []
+        files: list[Path] = []
         self.views: list[ViewSet] = []
         for entry in entries:
             if entry["index"] not in chosen:
@@ -134,9 +141,25 @@ class N2MDataset(Dataset):
                 self.errors.append(str(e))
                 continue
             self.rollouts.append(rollout)
-            self.views.append(self._viewpoints(rollout, self.root / entry["file"]))
+            files.append(self.root / entry["file"])
+            self.views.append(self._viewpoints(rollout, files[-1]))
         self._items = [(r, k) for r, v in enumerate(self.views) for k in range(len(v.poses_WB))]
         self._renderers: dict[int, SceneRenderer] = {}
+        self._sim_views: list[SimulatorViews] = []
+        if self.config.view_source == "simulator":
+            if self.cache_dir is None:
+                raise ValueError("N2MDataset: simulator views need a cache_dir")
+            self._sim_views = [
+                SimulatorViews.load_or_capture(
+                    self.cache_dir,
+                    path,
+                    manifest["task"],
+                    rollout.seed,
+                    views.poses_WB,
+                    self.config.voxel_m,
+                )
+                for rollout, views, path in zip(self.rollouts, self.views, files, strict=True)
+            ]
 
     @property
     def rollout_indices(self) -> list[int]:
@@ -157,18 +180,22 @@ class N2MDataset(Dataset):
         r, k = self._items[i]
         rollout = self.rollouts[r]
         pose = self.views[r].poses_WB[k]
-        rendered = self._renderer(r).render(pose[None])
         rng = np.random.default_rng([self.config.seed, rollout.index, k, epoch, SAMPLE_STREAM])
-        sample = make_sample(
-            rollout.cloud,
-            rendered.indices[0],
-            pose,
-            rollout.X_WB,
-            self.config,
-            rng,
-            pixels=rendered.pixels[0],
-            camera=rollout.camera,
-        )
+        if self._sim_views:
+            view = self._sim_views[r].view(k)
+            sample = make_sample(view, np.arange(len(view)), pose, rollout.X_WB, self.config, rng)
+        else:
+            rendered = self._renderer(r).render(pose[None])
+            sample = make_sample(
+                rollout.cloud,
+                rendered.indices[0],
+                pose,
+                rollout.X_WB,
+                self.config,
+                rng,
+                pixels=rendered.pixels[0],
+                camera=rollout.camera,
+            )
         return {
             "cloud": torch.from_numpy(sample.cloud),
             "label": torch.from_numpy(sample.label.astype(np.float32)),
@@ -178,8 +205,10 @@ class N2MDataset(Dataset):
         }
 
     def view_cloud(self, r: int, k: int):
-        """The world-frame points of S that rollout `r`'s kept viewpoint `k` sees (un-augmented:
-        what the head camera would capture there)."""
+        """The world-frame points of rollout `r`'s kept viewpoint `k` (un-augmented): the
+        simulator capture with simulator views, else the points of S the z-buffer keeps."""
+        if self._sim_views:
+            return self._sim_views[r].view(k)
         rendered = self._renderer(r).render(self.views[r].poses_WB[k][None])
         return self.rollouts[r].cloud.select(rendered.indices[0])
 

@@ -1,0 +1,100 @@
+"""Training views rendered by the simulator's own head camera: the augmentation's upper bound.
+
+The paper's viewpoint augmentation re-renders the stitched cloud S from virtual base poses (a
+z-buffer over S: holes, resampling, what S never saw). Here we can do better than any real
+robot could: rebuild the rollout's scene (its seed fixes layout and task state) and capture
+the head camera — RenderEngineVtk, the very sensor N2M sees at run time — at the same kept
+viewpoints. Training on those views (``AugmentConfig.view_source = "simulator"``,
+``n2m.train --view_source simulator``) measures how much the paper's augmentation costs.
+
+Captures are voxel-filtered in the world frame (``voxel_m``, the inference filter's size; the
+sample pipeline voxel-filters again in its own frame, as it does for re-rendered views) and
+cached per rollout as two ``.npy`` arrays (points, per-view offsets) read memory-mapped, so
+loader workers share them through the page cache instead of each holding a copy.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from n2m_drake.perception.cloud import PointCloudXYZRGB
+from n2m_drake.perception.filters import voxel_downsample
+from n2m_drake.policies.rollout import build_rollout, place_robot
+from n2m_drake.runs import write_atomic
+from n2m_drake.tasks import make_task
+
+_VERSION = 1
+
+
+def capture_views(
+    task_name: str, seed: int, poses_WB: np.ndarray, voxel_m: float | None
+) -> list[PointCloudXYZRGB]:
+    """The head camera's world-frame clouds at `poses_WB` (n, 3) in trial `seed`'s scene."""
+    task = make_task(task_name)
+    station, _, diagram = build_rollout(task, task.make_expert(None), int(seed))
+    context = diagram.CreateDefaultContext()
+    views = []
+    for X_WB in np.asarray(poses_WB, dtype=np.float64):
+        place_robot(task, station, context, X_WB, int(seed))
+        cloud = station.capture_cloud(context)
+        views.append(voxel_downsample(cloud, voxel_m) if voxel_m else cloud)
+    return views
+
+
+class SimulatorViews:
+    """The cached simulator captures of one rollout's kept viewpoints (see the module
+    docstring); `view(k)` is viewpoint k's cloud."""
+
+    def __init__(self, points: np.ndarray, offsets: np.ndarray) -> None:
+        self._points = points  # (N, 6) float32: xyz (m, world) + rgb (0–255)
+        self._offsets = offsets  # (n + 1,) int64
+
+    def __len__(self) -> int:
+        return len(self._offsets) - 1
+
+    def view(self, k: int) -> PointCloudXYZRGB:
+        rows = np.asarray(self._points[self._offsets[k] : self._offsets[k + 1]])
+        return PointCloudXYZRGB(rows[:, :3].copy(), rows[:, 3:].astype(np.uint8))
+
+    @classmethod
+    def load_or_capture(
+        cls,
+        cache_dir: Path,
+        rollout_file: Path,
+        task_name: str,
+        seed: int,
+        poses_WB: np.ndarray,
+        voxel_m: float | None,
+    ) -> SimulatorViews:
+        """Reads the cache entry for (rollout file, poses, voxel size), else captures and
+        writes it atomically (a bad entry is recaptured)."""
+        poses_WB = np.asarray(poses_WB, dtype=np.float64)
+        digest = hashlib.sha1(Path(rollout_file).read_bytes())
+        digest.update(poses_WB.tobytes())
+        digest.update(json.dumps([_VERSION, voxel_m]).encode())
+        stem = f"{Path(rollout_file).stem}_sim_{digest.hexdigest()[:16]}"
+        points_path, offsets_path = (
+            cache_dir / f"{stem}.points.npy",
+            cache_dir / f"{stem}.offsets.npy",
+        )
+        try:
+            offsets = np.load(offsets_path)
+            points = np.load(points_path, mmap_mode="r")
+            if len(offsets) == len(poses_WB) + 1 and points.shape == (offsets[-1], 6):
+                return cls(points, offsets)
+        except (OSError, ValueError, EOFError):
+            pass
+        views = capture_views(task_name, seed, poses_WB, voxel_m)
+        offsets = np.concatenate([[0], np.cumsum([len(v) for v in views])]).astype(np.int64)
+        points = np.concatenate([np.column_stack([v.xyz, v.rgb]).astype(np.float32) for v in views])
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        for path, array in ((points_path, points), (offsets_path, offsets)):
+            buffer = io.BytesIO()
+            np.save(buffer, array)
+            write_atomic(path, buffer.getvalue())
+        return cls(np.load(points_path, mmap_mode="r"), offsets)
