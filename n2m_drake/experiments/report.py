@@ -118,11 +118,17 @@ def success_map_lines(root: Path) -> list[str]:
     return lines or ["_No success maps yet._"]
 
 
-def _real_row(e: dict, train: dict) -> str:
+def _training_cells(e: dict, train: dict) -> str:
+    """The task, its rollouts, the training time and the held-out NLL: the first columns."""
     return (
         f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
         f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
         f"{e['nll_mean']:.2f} | "
+    )
+
+
+def _real_row(e: dict, train: dict) -> str:
+    return _training_cells(e, train) + (
         f"{e['n2m_dist_label_m_median']:.3f} m, {e['n2m_yaw_to_label_deg_median']:.1f}° "
         f"({e['reference_dist_label_m_median']:.3f} m) | "
         f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
@@ -139,10 +145,7 @@ def _fmt(value, digits: int, unit: str = "") -> str:
 
 
 def _rendered_row(e: dict, train: dict) -> str:
-    return (
-        f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
-        f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
-        f"{e['nll_mean']:.2f} | "
+    return _training_cells(e, train) + (
         f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
         f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
         f"{e['n2m_dist_label_m_median']:.3f} m ({e['reference_dist_label_m_median']:.3f} m) | "
