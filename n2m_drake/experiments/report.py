@@ -41,6 +41,8 @@ BENCH_ROWS = [
     ("n2m", "sampling_ms_median", "… of which GMM candidates (ms)", 1),
     ("n2m", "footprint_ms_median", "… of which footprint check (ms)", 1),
     ("predictors", "n2m_s_mean", "N2M prediction through the predictor interface (s)", 3),
+    ("planner", "plan_ms_median", "OMPL base plan across the pick_drop room, holonomic (ms)", 1),
+    ("planner", "plan_differential_ms_median", "… turn–drive–turn (ms)", 1),
 ]
 
 
