@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from n2m_drake.cli import UserError, check_output_file, run_main
+from n2m_drake.cli import check_output_file, parse_json_object, run_main
 from n2m_drake.cpu import cpu_info
 from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.runs import write_json
@@ -190,15 +190,11 @@ def main(argv=None) -> int:
     results = {}
     # An empty file (e.g. just created by the caller) counts as a new one.
     if args.only and args.output.is_file() and args.output.read_text().strip():
-        try:
-            results = json.loads(args.output.read_text())
-        except json.JSONDecodeError as e:
-            raise UserError(
-                f"--output: {args.output} is not a bench JSON ({e.msg} at line {e.lineno}); "
-                "--only keeps its other sections, so fix or remove it"
-            ) from None
-        if not isinstance(results, dict):
-            raise UserError(f"--output: {args.output} does not hold a JSON object of sections")
+        results = parse_json_object(
+            args.output.read_text(),
+            f"--output {args.output}",
+            "--only keeps the file's other sections: fix or remove it",
+        )
     for name in names:
         print(f"[bench] {name} ...", flush=True)
         section = SECTIONS[name]()

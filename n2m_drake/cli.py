@@ -86,46 +86,36 @@ def run_main(main: Callable, argv: Sequence[str] | None = None) -> int:
 # -- argparse types: rejected at parse time, with argparse's usage line ---------------------
 
 
-def _number(text: str, kind: type, what: str):
+def _number(text: str, kind: type, lowest: float, *, above: bool = False):
+    """``text`` as a finite ``kind`` that is >= ``lowest`` (> with ``above``)."""
+    what = f"{'a whole number' if kind is int else 'a number'} {'>' if above else '>='} {lowest}"
     try:
         value = kind(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-    if kind is float and not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    if not math.isfinite(value) or value < lowest or (above and value == lowest):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
     return value
 
 
 def positive_int(text: str) -> int:
     """A count that must be at least 1 (trials, episodes, successes, steps)."""
-    value = _number(text, int, "a whole number >= 1")
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return value
+    return _number(text, int, 1)
 
 
 def nonneg_int(text: str) -> int:
-    """A whole number >= 0 (seeds, worker counts where 0 means in-process)."""
-    value = _number(text, int, "a whole number >= 0")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
+    """A whole number >= 0 (worker counts where 0 means in-process)."""
+    return _number(text, int, 0)
 
 
 def positive_float(text: str) -> float:
     """A finite number > 0 (steps, sizes, rates)."""
-    value = _number(text, float, "a number > 0")
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
+    return _number(text, float, 0.0, above=True)
 
 
 def nonneg_float(text: str) -> float:
     """A finite number >= 0 (durations, half-widths)."""
-    value = _number(text, float, "a number >= 0")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
+    return _number(text, float, 0.0)
 
 
 class DefaultsHelpFormatter(
@@ -179,15 +169,15 @@ def check_input_file(path: str | Path, what: str) -> Path:
     return path
 
 
-def parse_json_object(text: str, what: str) -> dict:
-    """The JSON object ``text`` holds; a UserError naming the option otherwise."""
+def parse_json_object(text: str, what: str, fix: str) -> dict:
+    """The JSON object ``text`` holds; else a UserError naming ``what`` (an option, a file)
+    and saying how to ``fix`` it."""
     try:
         value = json.loads(text)
     except json.JSONDecodeError as e:
         raise UserError(
-            f"{what}: not valid JSON ({e.msg} at column {e.colno}): {text!r}; "
-            'write an object such as \'{"head": "flatten"}\''
+            f"{what}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}); {fix}"
         ) from None
     if not isinstance(value, dict):
-        raise UserError(f"{what}: expected a JSON object such as '{{\"key\": 1}}', got {text!r}")
+        raise UserError(f"{what}: holds a JSON {type(value).__name__}, not an object; {fix}")
     return value

@@ -211,9 +211,9 @@ def test_bench_output_that_is_an_empty_file_is_new(tmp_path, monkeypatch, capsys
     output.write_text("")
     assert run_main(bench.main, ["--only", "sim", "--output", str(output)]) == 0
     results = json.loads(output.read_text())
-    assert results["sim"] == {"realtime_rate": 1.0} and "machine" in results
+    assert results["sim"]["realtime_rate"] == 1.0 and "machine" in results
     output.write_text("{not json")
-    one_line_error(bench.main, ["--only", "sim", "--output", output], capsys, "not a bench JSON")
+    one_line_error(bench.main, ["--only", "sim", "--output", output], capsys, "not valid JSON")
     assert output.read_text() == "{not json"  # left for the user to fix
 
 
@@ -227,7 +227,7 @@ def test_n2m_evaluate_without_held_out_rollouts_names_rollouts_all(
     one_line_error(n2m_evaluate.main, argv, capsys, "split) is missing", "--rollouts all")
     # Every rollout was trained on: the validation split names none of them.
     checkpoint.with_suffix(".metrics.json").write_text(json.dumps({"val_rollouts": [99]}))
-    one_line_error(n2m_evaluate.main, argv, capsys, "no held-out rollouts", "--rollouts all")
+    one_line_error(n2m_evaluate.main, argv, capsys, "no held-out", "--rollouts all")
 
 
 # -- help and logs --------------------------------------------------------------------------

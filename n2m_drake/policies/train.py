@@ -112,7 +112,9 @@ def main(argv: list[str] | None = None) -> Path:
     else:
         task, name, demos = args.task, args.policy, args.demos
         check_output_dir(args.output_dir)
-        overrides = parse_json_object(args.policy_text, "--policy_text")
+        overrides = parse_json_object(
+            args.policy_text, "--policy_text", 'write an object such as \'{"head": "flatten"}\''
+        )
         read_manifest(demos)  # a missing or corrupt demo directory, before any work
         if args.image_size is not None:
             overrides["image_size"] = args.image_size
