@@ -47,8 +47,8 @@ class BasePlannerConfig:
         max_accel_mps2: base translational acceleration limit for the time parameterization.
         max_yaw_accel_radps2: base yaw acceleration limit.
         goal_tolerance_m: SE(2) distance at which the goal counts as reached by the planner.
-        seed: seeds OMPL's random number generator (process-global in OMPL: set once, by
-            the first planner a process builds).
+        seed: seeds OMPL's random number generator, reseeded for every query (see
+            `BasePlanner`), so plans do not depend on what the process planned before.
     """
 
     algorithm: str = "RRTConnect"

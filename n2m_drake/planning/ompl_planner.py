@@ -34,7 +34,6 @@ from n2m_drake.planning.config import BasePlannerConfig
 from n2m_drake.planning.trajectory import turn_drive_turn
 
 ou.setLogLevel(ou.LOG_WARN)
-_SEEDED = []
 
 
 @dataclass
@@ -80,10 +79,15 @@ class PlanResult:
 
 
 def _seed_ompl(seed: int) -> None:
-    # OMPL's seed is process-global and only takes effect before its first RNG exists.
-    if not _SEEDED:
-        ou.RNG.setSeed(max(1, int(seed)))
-        _SEEDED.append(seed)
+    """Reseeds OMPL's process-global generator (the planners and samplers a query creates draw
+    their seeds from it). OMPL logs an error when its generator has already been used, but the
+    reseed takes effect; the log is silenced for the call."""
+    level = ou.getLogLevel()
+    ou.setLogLevel(ou.LOG_NONE)
+    try:
+        ou.RNG.setSeed(int(seed))
+    finally:
+        ou.setLogLevel(level)
 
 
 def motion_samples(q0, q1, drive: str, resolution_m: float, radius_m: float) -> np.ndarray:
@@ -179,7 +183,15 @@ class _MotionValidator(ob.MotionValidator):
 class BasePlanner:
     """Plans base paths with OMPL; one instance serves many queries (any grids)."""
 
-    def __init__(self, config: BasePlannerConfig | None = None, footprint: Footprint | None = None):
+    def __init__(
+        self,
+        config: BasePlannerConfig | None = None,
+        footprint: Footprint | None = None,
+        stream: int = 0,
+    ):
+        """`stream` (e.g. the trial seed) and `config.seed` seed the queries: the i-th query of
+        a planner is seeded from (config.seed, stream, i), so a trial plans the same in any
+        process, whatever was planned there before."""
         self.config = config if config is not None else BasePlannerConfig()
         problems = self.config.validate()
         if problems:
@@ -189,7 +201,8 @@ class BasePlanner:
             base.x_min_m, base.x_max_m, base.y_min_m, base.y_max_m,
             base.inflation_m + self.config.inflation_m,
         )  # fmt: skip
-        _seed_ompl(self.config.seed)
+        self._stream = int(stream)
+        self.queries = 0
 
     def checker(self, grid: OccupancyGrid) -> MemoChecker:
         """The (memoized) footprint checker the planner validates states with on `grid`;
@@ -220,6 +233,9 @@ class BasePlanner:
         if np.hypot(*(goal[:2] - start[:2])) < 1e-6 and turn < 1e-6:
             path = np.stack([start, goal])
             return PlanResult(True, None, path, time.perf_counter() - t0, raw_states=2, **common)
+        query_seed = np.random.default_rng([self.config.seed, self._stream, self.queries])
+        self.queries += 1
+        _seed_ompl(int(query_seed.integers(1, 2**31)))
         path, raw, simplify_s, status = self._solve(checker, start, goal, timeout_s)
         elapsed = time.perf_counter() - t0
         if path is None:

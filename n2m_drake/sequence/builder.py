@@ -137,7 +137,7 @@ def build_sequence(scenario: Scenario, meshcat: Meshcat | None = None) -> Sequen
         Sequencer(
             station,
             [Stage(t, stage_label(s.predictor)) for t, s in zip(tasks, stage_configs, strict=True)],
-            BasePlanner(scenario.planner),
+            BasePlanner(scenario.planner, stream=scenario.seed),
             scenario.sequence,
             limits,
             seed=scenario.seed,

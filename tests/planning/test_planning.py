@@ -121,3 +121,15 @@ def test_trajectory_of_one_pose_stands_still():
     traj = time_parameterize(np.array([[0.5, 0.5, 0.2]]), LIMITS)
     assert traj.duration_s == 0.0
     np.testing.assert_allclose(traj.value(3.0), [0.5, 0.5, 0.2])
+
+
+def test_plans_are_seeded_per_query_not_per_process():
+    grid = room_with_door()
+    query = ([-2.0, 1.2, 0.5], [2.0, -1.2, 3.0])
+    first = BasePlanner(BasePlannerConfig(simplify=False), stream=3)
+    other = BasePlanner(BasePlannerConfig(simplify=False), stream=4)
+    paths = [first.plan(grid, *query).path]
+    for _ in range(3):
+        other.plan(grid, *query)  # OMPL's generator moves on meanwhile
+    paths.append(BasePlanner(BasePlannerConfig(simplify=False), stream=3).plan(grid, *query).path)
+    np.testing.assert_array_equal(paths[0], paths[1])
