@@ -114,3 +114,27 @@ def test_simulator_views_are_the_head_camera_at_the_kept_viewpoints(pick_rollout
     monkeypatch.setattr(sim_views, "capture_views", lambda *a, **k: pytest.fail("recaptured"))
     again = N2MDataset(pick_rollouts, split="all", config=config, cache_dir=cache)
     np.testing.assert_array_equal(again.view_cloud(r, k).xyz, view.xyz)
+
+
+def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_rollouts, tmp_path):
+    """A 'leaky' model that always answers "stand where the cloud was taken" (its mixture at
+    the base frame's origin) moves with the capture: the check must report the full 0.3 m."""
+    import torch
+
+    from n2m_drake.n2m.encoders import PointNetConfig
+    from n2m_drake.n2m.gmm import GMMHeadConfig
+    from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
+
+    config = ModelConfig(
+        PointNetConfig(num_points=256, dims=(32, 64)),
+        GMMHeadConfig(hidden_dims=(64,), init_std=(0.05, 0.05, 0.05)),
+    )
+    model = build_model(config, seed=0)
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.zero_()  # the output no longer depends on the cloud
+    model.head.initialize_from_poses(np.zeros((4, 3)))
+    path = save_checkpoint(tmp_path / "leaky.pt", model, config, {"task": "pick"})
+    summary = evaluate_module.evaluate(path, pick_rollouts, "all", views=1)["summary"]
+    assert summary["capture_shift_pairs"] >= 1
+    assert summary["capture_shift_prediction_m_median"] == pytest.approx(0.3, abs=0.02)
