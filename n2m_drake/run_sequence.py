@@ -32,7 +32,7 @@ from n2m_drake.perception.occupancy import Footprint, FootprintChecker, Occupanc
 from n2m_drake.policies.trials import worker_init
 from n2m_drake.pool import run_pool
 from n2m_drake.runs import make_run_dir, write_atomic, write_json
-from n2m_drake.scenario import TASKS, load_scenario, scenario_to_yaml
+from n2m_drake.scenario import TASKS, ScenarioError, load_scenario, scenario_to_yaml
 from n2m_drake.scenario import validate_scenario as validate
 from n2m_drake.sequence.builder import check_stages, stage_label
 from n2m_drake.sequence.config import resolved_stages
@@ -63,7 +63,10 @@ def navigation_end_pose(station, context, task, seed: int) -> np.ndarray:
 def apply_predictor(scenario, tag: str) -> None:
     """Sets every stage's predictor to the YAML tag ``tag`` (e.g. ``!Reachability {mode:
     best}``), parsed and validated like a scenario field."""
-    predictor = load_scenario(data=f"{{predictor: {tag}}}").predictor
+    try:
+        predictor = load_scenario(data=f"{{predictor: {tag}}}").predictor
+    except ScenarioError as e:  # name the flag, not the YAML string it became
+        raise ScenarioError(f"--predictor {tag!r}: {str(e).split(': ', 1)[-1]}") from e
     if scenario.sequence.stages:
         for stage in scenario.sequence.stages:
             stage.predictor = copy.deepcopy(predictor)
