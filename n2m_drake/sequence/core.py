@@ -12,6 +12,7 @@ from scipy.ndimage import minimum_filter
 from n2m_drake.perception.camera import CameraIntrinsics
 from n2m_drake.perception.cloud import PointCloudXYZRGB, project_points_to_pixels
 from n2m_drake.perception.occupancy import OccupancyGrid
+from n2m_drake.planning.trajectory import BaseTrajectory
 from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
 
 
@@ -92,6 +93,45 @@ class SceneMap:
             xyz = np.concatenate(self._xyz) if self._xyz else np.zeros((0, 3), np.float32)
             self._grid = OccupancyGrid.from_cloud(xyz, resolution_m=self.resolution_m)
         return self._grid
+
+
+@dataclass
+class Stage:
+    """A stage as the sequencer needs it: the task object and its predictor's label."""
+
+    task: object
+    predictor: str
+
+
+@dataclass
+class SequenceState:
+    """The sequencer's abstract state (small: the map and planner tables are attributes)."""
+
+    records: list[StageRecord]
+    entered: bool = False
+    trajectory: BaseTrajectory | None = None
+    trajectory_t0: float = 0.0
+    hold_pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    target_pose: np.ndarray | None = None
+    view: DepthView | None = None
+    view_points: np.ndarray | None = None
+    last_view_t: float = 0.0
+
+
+def capture_view(station, root_context) -> tuple[PointCloudXYZRGB, DepthView]:
+    """The head camera's cloud (robot pixels masked) and DepthView rendered now in
+    `root_context`, as `Station.capture_cloud` renders it."""
+    sensor_context = station.camera.GetMyContextFromRoot(root_context)
+    depth = station.camera.depth_image_32F_output_port().Eval(sensor_context)
+    X_WB = station.camera.body_pose_in_world_output_port().Eval(sensor_context)
+    cloud = station.point_cloud_system.cloud_from_images(
+        depth=depth,
+        rgba=station.camera.color_image_output_port().Eval(sensor_context),
+        label=station.camera.label_image_output_port().Eval(sensor_context),
+        X_WB=X_WB,
+    )
+    X_CW = (X_WB @ station.X_BC).inverse().GetAsMatrix4()
+    return cloud, DepthView(np.array(depth.data)[..., 0], X_CW, station.intrinsics)
 
 
 def sample_navigation_pose(

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -25,7 +24,7 @@ from pydrake.multibody.plant import ContactResults
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from n2m_drake.planning.ompl_planner import BasePlanner
-from n2m_drake.planning.trajectory import BaseTrajectory, Limits, time_parameterize
+from n2m_drake.planning.trajectory import Limits, time_parameterize
 from n2m_drake.predictors.base import PosePrediction
 from n2m_drake.sequence.config import SequenceConfig
 from n2m_drake.sequence.core import (
@@ -33,7 +32,10 @@ from n2m_drake.sequence.core import (
     DepthView,
     Mode,
     SceneMap,
+    SequenceState,
+    Stage,
     StageRecord,
+    capture_view,
     points_near,
     robot_scene_contact,
     sample_navigation_pose,
@@ -45,29 +47,6 @@ NAV_STREAM = 21
 TCP_FRAME = "panda_hand_tcp"
 ARM_HOME_TOLERANCE_RAD = 0.03
 CHANGE_RADIUS_M = 1.0
-
-
-@dataclass
-class Stage:
-    """A stage as the sequencer needs it: the task object and its predictor's label."""
-
-    task: object
-    predictor: str
-
-
-@dataclass
-class SequenceState:
-    """The sequencer's abstract state (small: the map and planner tables are attributes)."""
-
-    records: list[StageRecord]
-    entered: bool = False
-    trajectory: BaseTrajectory | None = None
-    trajectory_t0: float = 0.0
-    hold_pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    target_pose: np.ndarray | None = None
-    view: DepthView | None = None
-    view_points: np.ndarray | None = None
-    last_view_t: float = 0.0
 
 
 class Sequencer(LeafSystem):
@@ -357,20 +336,9 @@ class Sequencer(LeafSystem):
     def _view(self, k: int) -> tuple[DepthView, np.ndarray]:
         """Captures the head camera now: the cloud joins the map; returns the capture's
         DepthView and its points near the stage target, for change detection."""
-        station = self.station
-        sensor_context = station.camera.GetMyContextFromRoot(self._scratch)
-        depth = station.camera.depth_image_32F_output_port().Eval(sensor_context)
-        X_WB = station.camera.body_pose_in_world_output_port().Eval(sensor_context)
-        cloud = station.point_cloud_system.cloud_from_images(
-            depth=depth,
-            rgba=station.camera.color_image_output_port().Eval(sensor_context),
-            label=station.camera.label_image_output_port().Eval(sensor_context),
-            X_WB=X_WB,
-        )
+        cloud, view = capture_view(self.station, self._scratch)
         self.scene_map.add(cloud, self._gripper_W())
-        X_CW = (X_WB @ station.X_BC).inverse().GetAsMatrix4()
-        view = DepthView(np.array(depth.data)[..., 0], X_CW, station.intrinsics)
-        p_target = self.stages[k].task.target_position(station, self._scratch)
+        p_target = self.stages[k].task.target_position(self.station, self._scratch)
         return view, points_near(cloud, p_target, CHANGE_RADIUS_M)
 
     def _perceive(self, context, seq, k, t, dt):
