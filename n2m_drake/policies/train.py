@@ -37,7 +37,6 @@ from n2m_drake.policies.demos import read_manifest
 from n2m_drake.policies.learned import ExecutionConfig
 from n2m_drake.policies.registry import POLICIES, make_config, policy_spec
 from n2m_drake.runs import make_run_dir
-from n2m_drake.tasks import task_names
 
 # Sized for ~150 demos x 60 steps at 96 px (~8k training samples per epoch) on 2 idle CPU
 # cores: measured ~16 s (cnn) and ~35 s (transformer) per epoch, so ~16 and ~18 min;
@@ -52,9 +51,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         description=__doc__.split("\n\n")[0],
         formatter_class=DefaultsHelpFormatter,
     )
-    parser.add_argument(
-        "--task", choices=task_names(), help="task name; must match the demo manifest"
-    )
+    parser.add_argument("--task", help="task name; must match the demo manifest")
     parser.add_argument("--policy", default="cnn", choices=sorted(POLICIES))
     parser.add_argument("--demos", help="demo directory (manifest.json + episode_*.npz)")
     parser.add_argument("--output_dir", default="outputs", help="root of run directories")

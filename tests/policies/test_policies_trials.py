@@ -6,9 +6,8 @@ from n2m_drake.policies.trials import PolicySpec, run_trials, wilson_interval
 
 
 def _strip(outcome):
-    d = outcome.to_dict()
-    d.pop("wall_time_s")
-    return d
+    """The outcome without its wall-clock timings (they differ from run to run)."""
+    return {k: v for k, v in outcome.to_dict().items() if not k.endswith("wall_time_s")}
 
 
 def test_serial_and_parallel_agree():
