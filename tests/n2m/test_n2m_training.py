@@ -77,10 +77,12 @@ def test_fit_is_deterministic_and_a_time_cap_shortens_the_schedule():
     assert [h["loss"] for h in a.history] == [h["loss"] for h in b.history]
     assert a.scheduled_steps == b.scheduled_steps == 15
     # A cap far below max_steps' duration: the schedule is cut to fit, and still anneals.
+    # The cap leaves room for the 11-step rate probe even on a loaded 2-core machine (a step
+    # took ~0.2 s there); the hard limit still holds.
     capped = _tiny_run(
-        TrainConfig(lr=3e-3, warmup_steps=3, max_steps=100_000, max_time_s=1.5), 10**6
+        TrainConfig(lr=3e-3, warmup_steps=3, max_steps=100_000, max_time_s=8.0), 10**6
     )
-    assert 11 <= capped.scheduled_steps < 100_000 and capped.seconds < 5.0
+    assert 11 <= capped.scheduled_steps < 100_000 and capped.seconds < 16.0
     if capped.steps == capped.scheduled_steps:  # not stopped by the hard limit first
         assert capped.history[-1]["progress"] > 0.9
 
