@@ -65,8 +65,10 @@ def test_enclosed_goal_fails_cleanly_with_a_reason():
 
 @pytest.mark.parametrize("algorithm", PLANNER_ALGORITHMS)
 def test_every_algorithm_plans(algorithm):
-    # FMT / BFMT expand a fixed batch of 1000 samples first (~0.4-1 s here).
-    timeout_s = 3.0 if "FMT" in algorithm else 0.3
+    # FMT / BFMT expand a fixed batch of 1000 samples first (~0.4-1 s here, several seconds
+    # on a loaded machine); the others return as soon as they have a path, or refine (the
+    # asymptotically optimal ones) until the timeout.
+    timeout_s = 15.0 if "FMT" in algorithm else 0.3
     planner = BasePlanner(BasePlannerConfig(algorithm=algorithm, timeout_s=timeout_s))
     result = planner.plan(room_with_door(), [-2.0, 1.0, 0.0], [-1.0, -1.0, 1.0])
     assert result.success, result.status
