@@ -22,13 +22,11 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
 from pydrake.geometry import Meshcat
 from tqdm import tqdm
 
 from n2m_drake.cli import UserError, check_output_dir, positive_int, run_main
 from n2m_drake.paths import DIAGRAMS_DIR
-from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 from n2m_drake.policies.trials import worker_init
 from n2m_drake.pool import run_pool
 from n2m_drake.runs import make_run_dir, write_atomic, write_json
@@ -38,26 +36,6 @@ from n2m_drake.sequence.builder import check_stages, stage_label
 from n2m_drake.sequence.config import resolved_stages
 from n2m_drake.sequence.run import run_trial
 from n2m_drake.sequence.sankey import plot_sankey
-from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
-
-
-def navigation_end_pose(station, context, task, seed: int) -> np.ndarray:
-    """A seeded task-area pose around the stage's reference, target in view, footprint free
-    (checked against the stitched cloud captured at the reference pose). Used by
-    ``experiments.reposition``, which stands the base there without planning."""
-    (reference,) = task.reference_poses(station, context)[:1]
-    p_target = task.target_position(station, context)
-    scratch = context.Clone()
-    station.set_base_pose(scratch, reference)
-    grid = OccupancyGrid.from_cloud(station.capture_stitched_cloud(scratch))
-    checker = FootprintChecker(grid, Footprint())
-    in_view = target_in_view(p_target)
-
-    def accept(poses):
-        return in_view(poses) & checker.are_free(poses)
-
-    rng = np.random.default_rng([seed, 7])
-    return sample_region(TASK_AREA, reference, rng, 1, p_WTarget=p_target, accept=accept)[0]
 
 
 def apply_predictor(scenario, tag: str) -> None:
