@@ -29,6 +29,8 @@ DEMO_DIR=outputs/demos/${TASK}_wide
 ROLLOUTS=outputs/n2m_rollouts/${TASK}_v2
 POLICY_DIR=artifacts/policies/${TASK}
 CHECKPOINT=artifacts/checkpoints/${TASK}.pt
+DONE=outputs/pipeline/${TASK}  # stage markers (ignored folder)
+mkdir -p outputs/pipeline
 
 run() { echo "+ $*" >&2; "$@"; }
 want() { [[ " $STAGES " == *" $1 "* ]]; }
@@ -38,7 +40,7 @@ if want demos; then
     --output_dir "$DEMO_DIR" --workers 2
 fi
 
-if want policy && [ ! -f "$POLICY_DIR/cnn.pt.done" ]; then
+if want policy && [ ! -f "$DONE.policy.done" ]; then
   run $PY -m n2m_drake.policies.train --task "$TASK" --policy cnn --demos "$DEMO_DIR" \
     --output_dir "outputs/train/$TASK" --epochs "$POLICY_EPOCHS" \
     --max_minutes "$POLICY_MINUTES" --no_progress 2> "outputs/policy_train_$TASK.log"
@@ -47,15 +49,16 @@ if want policy && [ ! -f "$POLICY_DIR/cnn.pt.done" ]; then
   cp "$run_dir/checkpoint_best.pt" "$POLICY_DIR/cnn.pt"
   cp "$run_dir/config.json" "$POLICY_DIR/cnn_train_config.json"
   cp "$run_dir/metrics.json" "$POLICY_DIR/cnn_train_metrics.json"
-  echo "$run_dir" > "$POLICY_DIR/cnn.pt.done"
+  echo "$run_dir" > "$DONE.policy.done"
 fi
 
 if want policy_eval; then
-  for poses in reference region:basin; do
+  for poses in ${EVAL_POSES:-reference region:basin}; do
     out=$POLICY_DIR/cnn_eval_${poses#region:}.json
-    [ -f "$out" ] || run $PY -m n2m_drake.policies.evaluate --task "$TASK" \
+    [ -f "$DONE.eval_${poses#region:}.done" ] || run $PY -m n2m_drake.policies.evaluate --task "$TASK" \
       --policy "$POLICY_DIR/cnn.pt" --poses "$poses" --trials "$TRIALS" --seed "$EVAL_SEED" \
       --copy_to "$out"
+    touch "$DONE.eval_${poses#region:}.done"
   done
 fi
 
@@ -64,11 +67,11 @@ if want n2m_collect; then
     --successes "$SUCCESSES" --output_dir "$ROLLOUTS" --workers 2
 fi
 
-if want n2m_train && [ ! -f "$CHECKPOINT.done" ]; then
+if want n2m_train && [ ! -f "$DONE.n2m_train.done" ]; then
   run $PY -m n2m_drake.n2m.train --task "$TASK" --data "$ROLLOUTS" \
     --items_per_epoch "$N2M_ITEMS" --max_minutes "$N2M_MINUTES" --no_progress \
     --copy_to "$CHECKPOINT" ${PRETRAINED:+--pretrained "$PRETRAINED"}
-  touch "$CHECKPOINT.done"
+  touch "$DONE.n2m_train.done"
 fi
 
 if want n2m_eval; then
