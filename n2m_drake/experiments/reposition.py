@@ -96,7 +96,7 @@ def _predictor(task_name: str, name: str, checkpoint: str | None):
 def navigation_pose(task, station, context, seed: int, index: int) -> np.ndarray:
     """Trial `index`'s navigation end pose, around reference pose ``index mod K``."""
     rng = np.random.default_rng([seed, NAV_STREAM])
-    return task_area_poses(task, station, context, rng, 1, index % task.num_modes)[0]
+    return task_area_poses(task, station, context, rng, 1, index % task.num_modes, seed)[0]
 
 
 def run_reposition_trial(trial: RepositionTrial) -> dict:

@@ -156,7 +156,7 @@ def evaluate(
         place_robot(task, station, context, rollout.X_WB, rollout.seed)
         rng = np.random.default_rng([seed, rollout.seed, EVAL_STREAM])
         navs = task_area_poses(
-            task, station, context, rng, views, _label_mode(rollout, reference_W)
+            task, station, context, rng, views, _label_mode(rollout, reference_W), rollout.seed
         )
         renderer = SceneRenderer(rollout.cloud.xyz, rollout.camera, augment.render)
         for k, nav in enumerate(navs):

@@ -133,12 +133,19 @@ def place_robot(task: Task, station, context, X_WB, seed: int) -> None:
 
 
 def task_area_poses(
-    task: Task, station, context, rng: np.random.Generator, num: int, reference: int = 0
+    task: Task,
+    station,
+    context,
+    rng: np.random.Generator,
+    num: int,
+    reference: int = 0,
+    seed: int | None = None,
 ) -> np.ndarray:
     """`num` base poses drawn like navigation end poses: uniform in the task area (design §3:
     2 × 2 m, ±30°) around reference pose `reference`, the target in view, the robot free of
-    the scene (the simulator's geometry at the context's scene state). The context is left
-    untouched."""
+    the scene (the simulator's geometry). With `seed`, the task state is reset at each
+    candidate as trial `seed` would be (`place_robot`: for drop the box moves with the hand);
+    without, only the base moves. The context is left untouched."""
     references = task.reference_poses(station, context)
     X_WRef = references[reference % len(references)]
     p_WTarget = task.target_position(station, context)
@@ -148,7 +155,10 @@ def task_area_poses(
     def free(poses: np.ndarray) -> np.ndarray:
         keep = in_view(poses)
         for i in np.flatnonzero(keep):
-            station.set_base_pose(scratch, poses[i])
+            if seed is None:
+                station.set_base_pose(scratch, poses[i])
+            else:
+                place_robot(task, station, scratch, poses[i], seed)
             keep[i] = start_in_collision(station, scratch) is None
         return keep
 

@@ -52,7 +52,7 @@ from n2m_drake.n2m.data.rollouts import (
 )
 from n2m_drake.perception.cameras import robot_render_labels
 from n2m_drake.perception.stitch import stitch
-from n2m_drake.policies.rollout import StartPose, rollout, task_area_poses
+from n2m_drake.policies.rollout import StartPose, place_robot, rollout, task_area_poses
 from n2m_drake.policies.trials import PolicySpec, check_policy, make_policy, worker_init
 from n2m_drake.pool import run_pool
 from n2m_drake.tasks import make_task, task_names
@@ -71,20 +71,27 @@ def capture_poses(station, context, task, seed: int, num: int, reference: int = 
     the robot's masked shadow) — measured, a 0.3 m capture shift moved the prediction 0.15 m.
     """
     rng = np.random.default_rng([seed, CAPTURE_STREAM])
-    return task_area_poses(task, station, context, rng, num, reference)
+    return task_area_poses(task, station, context, rng, num, reference, seed=seed)
 
 
-def capture_scene(station, context, task, poses_W: np.ndarray | None = None) -> SceneCapture:
+def capture_scene(
+    station, context, task, poses_W: np.ndarray | None = None, seed: int | None = None
+) -> SceneCapture:
     """S and the camera model; the context is left untouched. S is stitched from the robot's
-    turn-in-place captures at each of `poses_W` (None: at its current pose); the camera model
-    (X_BC, the robot's own pixels) is the current pose's, the same at any base pose."""
+    turn-in-place captures at each of `poses_W` (None: at its current pose), with the task
+    state of trial `seed` reset there (`place_robot`: the drop box stays in the hand, never
+    left floating where the start pose held it); the camera model (X_BC, the robot's own
+    pixels) is the current pose's, the same at any base pose."""
     if poses_W is None:
         cloud = station.capture_stitched_cloud(context)
     else:
         scratch = context.Clone()
         clouds = []
         for X_WB in poses_W:
-            station.set_base_pose(scratch, X_WB)
+            if seed is None:
+                station.set_base_pose(scratch, X_WB)
+            else:
+                place_robot(task, station, scratch, X_WB, seed)
             clouds.append(station.capture_stitched_cloud(scratch))
         cloud = stitch(clouds, voxel_size_m=station.scenario.perception.stitch_voxel_m)
     sensor_context = station.camera.GetMyContextFromRoot(context)
@@ -160,6 +167,7 @@ def run_collect_trial(trial: CollectTrial) -> dict:
                 trial.num_capture_poses,
                 trial.index % task.num_modes,
             ),
+            seed=trial.seed,
         ),
     )
     scene: SceneCapture = outcome.start_data
