@@ -9,10 +9,10 @@ Reference pose (where the demonstrations start, the Oracle's pose): the box stan
 ``REFERENCE_P_BO`` = (0.52, +0.18) m in the base frame — ahead and off to the left, the
 side of the mast camera the policies see through — with the base turned
 ``REFERENCE_YAW_FROM_TABLE_DEG`` = −10° from squarely facing the table, so the box lies
-~24° off the base's heading. Why there: an operator teaching a pick would park where the
+~19° off the base's heading. Why there: an operator teaching a pick would park where the
 arm works comfortably and the policy camera (on the mast's left, looking 15° inward) has the
 box near the image centre, not where a passer-by would stand; a person asked where to park
-picks "0.5 m in front, facing it" (the Heuristic), which is ~0.2 m and ~24° from this pose —
+picks "0.5 m in front, facing it" (the Heuristic), which is ~0.2 m and ~20° from this pose —
 outside the basin that demonstrations from here teach. The preference is therefore real but
 not guessable, as the paper's operators found (they needed several tries to learn theirs).
 Demonstrations start within ±8 cm in depth, ±12 cm laterally and ±10° of it
