@@ -162,6 +162,8 @@ def evaluate(
         for k, nav in enumerate(navs):
             place_robot(task, station, context, nav, rollout.seed)
             real = inference.predict(station.capture_cloud(context), nav)
+            if k == 0:  # reused by the capture-shift check below
+                first_real = real
             rendered_view = rollout.cloud.select(renderer.render(nav[None]).indices[0])
             rendered = inference.predict(rendered_view, nav)
             row = {"rollout": rollout.index, "view": k, "navigation_pose": nav.tolist()}
@@ -191,9 +193,7 @@ def evaluate(
             rows.append(row)
         # The capture-pose check: the same scene captured 0.3 m to either side of the first
         # navigation pose should give (nearly) the same world pose.
-        nav = navs[0]
-        place_robot(task, station, context, nav, rollout.seed)
-        base = inference.predict(station.capture_cloud(context), nav)
+        nav, base = navs[0], first_real
         for side in (-1.0, 1.0):
             moved = offset_pose(nav, 0.0, side * SHIFT_M)
             place_robot(task, station, context, moved, rollout.seed)

@@ -111,8 +111,16 @@ def build_rollout(task: Task, policy, seed: int, *, overrides: str | None = None
             **controller_kw,
         ),
     )
+    connect_policy_controller(builder, station_system, controller, camera.name)
+    diagram = builder.Build()
+    return station, controller, diagram
+
+
+def connect_policy_controller(builder, station_system, controller, camera_name: str) -> None:
+    """Wires a policy controller to the station: the policy camera, arm, gripper, base and
+    body poses in; the arm and gripper commands out."""
     for src, dst in (
-        (f"{camera.name}.rgb_image", "image"),
+        (f"{camera_name}.rgb_image", "image"),
         ("arm.position_measured", "arm.position_measured"),
         ("gripper.position_measured", "gripper.position_measured"),
         ("base.pose_measured", "base.pose_measured"),
@@ -121,8 +129,6 @@ def build_rollout(task: Task, policy, seed: int, *, overrides: str | None = None
         builder.Connect(station_system.GetOutputPort(src), controller.GetInputPort(dst))
     for port in ("arm.position_command", "gripper.position_command"):
         builder.Connect(controller.GetOutputPort(port), station_system.GetInputPort(port))
-    diagram = builder.Build()
-    return station, controller, diagram
 
 
 def place_robot(task: Task, station, context, X_WB, seed: int) -> None:

@@ -25,6 +25,7 @@ from n2m_drake.planning.ompl_planner import BasePlanner
 from n2m_drake.planning.trajectory import Limits
 from n2m_drake.policies.learned import CheckpointError
 from n2m_drake.policies.registry import load_policy
+from n2m_drake.policies.rollout import connect_policy_controller
 from n2m_drake.predictors import make_predictor
 from n2m_drake.predictors.config import N2M, MobiPi, Reachability
 from n2m_drake.predictors.mobipi import make_station_renderer
@@ -193,16 +194,7 @@ def build_sequence(scenario: Scenario, meshcat: Meshcat | None = None) -> Sequen
             gripper_start_width_m=scenario.robot.arm.gripper_start_width_m,
         ),
     )
-    for src, dst in (
-        (f"{policy_camera.name}.rgb_image", "image"),
-        ("arm.position_measured", "arm.position_measured"),
-        ("gripper.position_measured", "gripper.position_measured"),
-        ("base.pose_measured", "base.pose_measured"),
-        ("plant.body_poses", "body_poses"),
-    ):
-        builder.Connect(station_system.GetOutputPort(src), controller.GetInputPort(dst))
-    for port in ("arm.position_command", "gripper.position_command"):
-        builder.Connect(controller.GetOutputPort(port), station_system.GetInputPort(port))
+    connect_policy_controller(builder, station_system, controller, policy_camera.name)
     builder.Connect(sequencer.GetOutputPort("policy.stage"), controller.GetInputPort("stage"))
     for name in ("mode", "records"):
         builder.ExportOutput(sequencer.GetOutputPort(name), f"sequencer.{name}")
