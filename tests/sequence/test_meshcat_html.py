@@ -5,8 +5,11 @@ the recording is compared with one of the same page with the robot's geometry de
 robot must account for a visible share of the pixels.
 """
 
+import os
 import shutil
+import signal
 import subprocess
+import time
 
 import numpy as np
 from PIL import Image
@@ -19,14 +22,42 @@ from n2m_drake.station import ARM_INSTANCE, BASE_INSTANCE, build_station
 CHROMIUM = "chromium-headless-shell"
 
 
-def screenshot(html_path, png_path):
-    subprocess.run(
-        [shutil.which(CHROMIUM) or CHROMIUM, "--no-sandbox", "--disable-gpu",
-         "--enable-unsafe-swiftshader", "--window-size=480,360",
-         "--virtual-time-budget=8000", f"--screenshot={png_path}", f"file://{html_path}"],
-        check=True, capture_output=True, timeout=120,
-    )  # fmt: skip
-    return np.asarray(Image.open(png_path).convert("RGB"), dtype=np.int16)
+def screenshot(html_path, png_path, attempts=3, wait_s=60.0):
+    """Chromium's screenshot of the page. Headless Chromium with `--virtual-time-budget`
+    sometimes writes the PNG and then never exits, or hangs before it (a known, intermittent
+    issue; CI saw one run past 120 s): each attempt gets `wait_s` of wall time, is killed once
+    the PNG is complete or its time is up, and a failed attempt is retried."""
+    command = [
+        shutil.which(CHROMIUM) or CHROMIUM, "--no-sandbox", "--disable-gpu",
+        "--disable-dev-shm-usage", "--enable-unsafe-swiftshader", "--window-size=480,360",
+        "--virtual-time-budget=8000", f"--screenshot={png_path}", f"file://{html_path}",
+    ]  # fmt: skip
+    errors = []
+    for _ in range(attempts):
+        png_path.unlink(missing_ok=True)
+        process = subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+        )
+        deadline = time.monotonic() + wait_s
+        while process.poll() is None and time.monotonic() < deadline and not _complete(png_path):
+            time.sleep(0.2)
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+        _, stderr = process.communicate()
+        if _complete(png_path):
+            return np.asarray(Image.open(png_path).convert("RGB"), dtype=np.int16)
+        errors.append(f"exit {process.returncode}: {stderr.decode(errors='replace')[-500:]}")
+    raise AssertionError(f"{CHROMIUM} wrote no screenshot in {attempts} attempts: {errors}")
+
+
+def _complete(png_path):
+    """The PNG is there and decodes (Chromium writes it in one go, but may be mid-write)."""
+    try:
+        with Image.open(png_path) as image:
+            image.load()
+        return True
+    except (OSError, SyntaxError):
+        return False
 
 
 def test_meshcat_html_shows_the_robot_in_headless_chromium(tmp_path):
