@@ -36,6 +36,7 @@ import functools
 import itertools
 import json
 import math
+import os
 import shutil
 import sys
 import time
@@ -237,6 +238,7 @@ def _datasets(config: RunConfig, cache_dir: Path) -> tuple[N2MDataset, N2MDatase
         lenient=True,
         cache_dir=cache_dir,
         max_rollouts=config.max_rollouts,
+        capture_workers=max(1, os.cpu_count() or 1),  # simulator views only; before training
     )
     train = N2MDataset(config.data, split="train", **common)
     val = N2MDataset(config.data, split="val", **common)

@@ -116,6 +116,29 @@ def test_simulator_views_are_the_head_camera_at_the_kept_viewpoints(pick_rollout
     np.testing.assert_array_equal(again.view_cloud(r, k).xyz, view.xyz)
 
 
+def test_simulator_views_captured_in_parallel_are_the_serial_ones(pick_rollouts, tmp_path):
+    from n2m_drake.n2m.data.augment import AugmentConfig
+    from n2m_drake.n2m.data.dataset import N2MDataset
+
+    config = AugmentConfig(num_viewpoints=4, view_source="simulator")
+    serial, parallel = (
+        N2MDataset(
+            pick_rollouts, split="all", config=config, cache_dir=tmp_path / name,
+            capture_workers=workers,
+        )
+        for name, workers in (("serial", 1), ("parallel", 2))
+    )  # fmt: skip
+    assert len(serial.rollouts) >= 2 and len(parallel) == len(serial)
+    for r, views in enumerate(serial.views):
+        for k in range(len(views.poses_WB)):
+            np.testing.assert_array_equal(
+                parallel.view_cloud(r, k).xyz, serial.view_cloud(r, k).xyz
+            )
+            np.testing.assert_array_equal(
+                parallel.view_cloud(r, k).rgb, serial.view_cloud(r, k).rgb
+            )
+
+
 def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_rollouts, tmp_path):
     """A 'leaky' model that always answers "stand where the cloud was taken" (its mixture at
     the base frame's origin) moves with the capture: the check must report the full 0.3 m."""

@@ -9,8 +9,10 @@ one kept viewpoint: it is rendered on demand (a few ms) and turned into a sample
 the same index gives the same sample until `set_epoch` changes the epoch. With
 ``outcome="failure"`` (or ``"any"``) it loads the failed rollouts instead (or as well): their
 "label" is the pose the policy failed from, so they are not N2M training data, but their scene
-clouds are free, unlabelled data for self-supervised pretraining (`n2m.pretrain`). Items are
-dicts:
+clouds are free, unlabelled data for self-supervised pretraining (`n2m.pretrain`). With
+``config.view_source == "simulator"`` a view is the head camera's capture at the viewpoint
+(`sim_views`), captured once per rollout into `cache_dir` by `capture_workers` processes.
+Items are dicts:
 
 =============  ===========  ===========================================================
 key            shape        meaning
@@ -56,7 +58,7 @@ from n2m_drake.n2m.data.rollouts import (
     load_rollout,
     read_manifest,
 )
-from n2m_drake.n2m.data.sim_views import SimulatorViews
+from n2m_drake.n2m.data.sim_views import SimulatorViews, ViewJob
 from n2m_drake.runs import write_atomic
 
 VIEW_STREAM = 21
@@ -106,6 +108,7 @@ class N2MDataset(Dataset):
         cache_dir: str | os.PathLike | None = None,
         max_rollouts: int | None = None,
         outcome: str = "success",
+        capture_workers: int = 1,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -149,17 +152,20 @@ class N2MDataset(Dataset):
         if self.config.view_source == "simulator":
             if self.cache_dir is None:
                 raise ValueError("N2MDataset: simulator views need a cache_dir")
-            self._sim_views = [
-                SimulatorViews.load_or_capture(
-                    self.cache_dir,
-                    path,
-                    manifest["task"],
-                    rollout.seed,
-                    views.poses_WB,
-                    self.config.voxel_m,
-                )
-                for rollout, views, path in zip(self.rollouts, self.views, files, strict=True)
-            ]
+            self._sim_views = SimulatorViews.load_or_capture_all(
+                [
+                    ViewJob(
+                        self.cache_dir,
+                        path,
+                        manifest["task"],
+                        rollout.seed,
+                        views.poses_WB,
+                        self.config.voxel_m,
+                    )
+                    for rollout, views, path in zip(self.rollouts, self.views, files, strict=True)
+                ],
+                workers=capture_workers,
+            )
 
     @property
     def rollout_indices(self) -> list[int]:

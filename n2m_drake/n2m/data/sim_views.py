@@ -15,6 +15,7 @@ loader workers share them through the page cache instead of each holding a copy.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -25,6 +26,7 @@ import numpy as np
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import voxel_downsample
 from n2m_drake.policies.rollout import build_rollout, place_robot
+from n2m_drake.pool import run_pool
 from n2m_drake.runs import write_atomic
 from n2m_drake.tasks import make_task
 
@@ -73,28 +75,68 @@ class SimulatorViews:
     ) -> SimulatorViews:
         """Reads the cache entry for (rollout file, poses, voxel size), else captures and
         writes it atomically (a bad entry is recaptured)."""
-        poses_WB = np.asarray(poses_WB, dtype=np.float64)
-        digest = hashlib.sha1(Path(rollout_file).read_bytes())
+        job = ViewJob(Path(cache_dir), Path(rollout_file), task_name, int(seed), poses_WB, voxel_m)
+        return _load(job) or _capture(job)
+
+    @classmethod
+    def load_or_capture_all(cls, jobs: list[ViewJob], workers: int = 1) -> list[SimulatorViews]:
+        """`load_or_capture` for every job; the missing entries are captured by `workers`
+        processes (`pool.run_pool`: Ctrl-C keeps every finished entry), so a first run over
+        100 rollouts × ~135 viewpoints (~70 ms a capture) takes minutes, not a quarter hour."""
+        missing = [job for job in jobs if _load(job) is None]
+        if missing and workers > 1:
+            queue = iter(missing)
+            run_pool(
+                _capture_entry, lambda _: next(queue, None), lambda job, _: None, workers=workers
+            )
+        return [_load(job) or _capture(job) for job in jobs]
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewJob:
+    """One rollout's cache entry: where, which scene (task, seed), which viewpoints."""
+
+    cache_dir: Path
+    rollout_file: Path
+    task_name: str
+    seed: int
+    poses_WB: np.ndarray
+    voxel_m: float | None
+
+    def paths(self) -> tuple[Path, Path]:
+        poses_WB = np.asarray(self.poses_WB, dtype=np.float64)
+        digest = hashlib.sha1(self.rollout_file.read_bytes())
         digest.update(poses_WB.tobytes())
-        digest.update(json.dumps([_VERSION, voxel_m]).encode())
-        stem = f"{Path(rollout_file).stem}_sim_{digest.hexdigest()[:16]}"
-        points_path, offsets_path = (
-            cache_dir / f"{stem}.points.npy",
-            cache_dir / f"{stem}.offsets.npy",
-        )
-        try:
-            offsets = np.load(offsets_path)
-            points = np.load(points_path, mmap_mode="r")
-            if len(offsets) == len(poses_WB) + 1 and points.shape == (offsets[-1], 6):
-                return cls(points, offsets)
-        except (OSError, ValueError, EOFError):
-            pass
-        views = capture_views(task_name, seed, poses_WB, voxel_m)
-        offsets = np.concatenate([[0], np.cumsum([len(v) for v in views])]).astype(np.int64)
-        points = np.concatenate([np.column_stack([v.xyz, v.rgb]).astype(np.float32) for v in views])
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        for path, array in ((points_path, points), (offsets_path, offsets)):
-            buffer = io.BytesIO()
-            np.save(buffer, array)
-            write_atomic(path, buffer.getvalue())
-        return cls(np.load(points_path, mmap_mode="r"), offsets)
+        digest.update(json.dumps([_VERSION, self.voxel_m]).encode())
+        stem = f"{self.rollout_file.stem}_sim_{digest.hexdigest()[:16]}"
+        return self.cache_dir / f"{stem}.points.npy", self.cache_dir / f"{stem}.offsets.npy"
+
+
+def _load(job: ViewJob) -> SimulatorViews | None:
+    points_path, offsets_path = job.paths()
+    try:
+        offsets = np.load(offsets_path)
+        points = np.load(points_path, mmap_mode="r")
+    except (OSError, ValueError, EOFError):
+        return None
+    if len(offsets) == len(job.poses_WB) + 1 and points.shape == (offsets[-1], 6):
+        return SimulatorViews(points, offsets)
+    return None
+
+
+def _capture(job: ViewJob) -> SimulatorViews:
+    views = capture_views(job.task_name, job.seed, job.poses_WB, job.voxel_m)
+    offsets = np.concatenate([[0], np.cumsum([len(v) for v in views])]).astype(np.int64)
+    rows = [np.column_stack([v.xyz, v.rgb]).astype(np.float32) for v in views]
+    points = np.concatenate(rows) if rows else np.zeros((0, 6), np.float32)  # none kept
+    job.cache_dir.mkdir(parents=True, exist_ok=True)
+    # The points first: an offsets file is only ever beside its complete points.
+    for path, array in zip(job.paths(), (points, offsets), strict=True):
+        buffer = io.BytesIO()
+        np.save(buffer, array)
+        write_atomic(path, buffer.getvalue())
+    return _load(job)
+
+
+def _capture_entry(job: ViewJob) -> None:
+    _capture(job)  # a worker returns nothing: the parent reads the entry from the cache
