@@ -22,6 +22,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 from pydrake.geometry import Meshcat
 from tqdm import tqdm
 
@@ -80,10 +81,32 @@ def summarize(trials: list[dict]) -> dict:
                 "reasons": dict(Counter(r["reason"] for r in reached if r["reason"])),
                 "base_motion_contacts": sum(r["base_motion_contacts"] for r in reached),
                 "base_motion_checks": sum(r["base_motion_checks"] for r in reached),
+                **_reference_summary(reached),
             }
         )
     summary["stages"] = stages
     return summary
+
+
+def _reference_summary(records: list[dict]) -> dict:
+    """How far the predicted poses were from the demonstrations' reference (median over the
+    stages that got a prediction), and the policy's success from near (≤ 10 cm, ≤ 10°) and
+    far poses: does the predictor stand the base in the policy's basin."""
+    predicted = [r for r in records if r.get("reference_dist_m") is not None]
+    if not predicted:
+        return {"predicted": 0}
+    dist = [r["reference_dist_m"] for r in predicted]
+    yaw = [r["reference_yaw_deg"] for r in predicted]
+    near = [r for r in predicted if r["reference_dist_m"] <= 0.10 and r["reference_yaw_deg"] <= 10]
+    far = [r for r in predicted if r not in near]
+    return {
+        "predicted": len(predicted),
+        "reference_dist_m_median": float(np.median(dist)),
+        "reference_yaw_deg_median": float(np.median(yaw)),
+        "near_reference": len(near),
+        "near_reference_successes": sum(r["outcome"] == "success" for r in near),
+        "far_successes": sum(r["outcome"] == "success" for r in far),
+    }
 
 
 def main(argv=None) -> int:
@@ -158,6 +181,14 @@ def main(argv=None) -> int:
             f" (failures: {failed}; robot-scene contacts while the base moved: "
             f"{s['base_motion_contacts']} in {s['base_motion_checks']} checks)"
         )
+        if s["predicted"]:
+            print(
+                f"  {'':<12} predicted pose to the reference: median "
+                f"{s['reference_dist_m_median']:.3f} m / {s['reference_yaw_deg_median']:.1f}°; "
+                f"within 10 cm / 10°: {s['near_reference']}/{s['predicted']} "
+                f"({s['near_reference_successes']} succeeded), farther: "
+                f"{s['far_successes']}/{s['predicted'] - s['near_reference']} succeeded"
+            )
     print(f"run directory: {run_dir}  ({summary['wall_time_s']:.0f} s)")
     return 0
 

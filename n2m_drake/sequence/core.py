@@ -38,7 +38,9 @@ class StageRecord:
     ``outcome`` is ``success``, ``failed`` or ``not_reached`` (an earlier stage failed);
     ``failed_in`` names the mode that failed, ``reason`` why. ``times_s`` holds the simulated
     seconds spent per mode, ``wall_s`` the wall seconds of perception, prediction and
-    planning calls.
+    planning calls. ``reference_*``: the demonstrations' reference pose nearest to the
+    predicted pose (the stage task's, in this scene) and how far the prediction is from it
+    (planar m, |yaw| deg) — whether the predictor stood the base in the policy's basin.
     """
 
     stage: str
@@ -50,6 +52,9 @@ class StageRecord:
     wall_s: dict = field(default_factory=dict)
     navigation_pose: list | None = None
     predicted_pose: list | None = None
+    reference_pose: list | None = None
+    reference_dist_m: float | None = None
+    reference_yaw_deg: float | None = None
     base_error_m: float | None = None
     plans: list = field(default_factory=list)
     predictions: int = 0
@@ -149,6 +154,17 @@ def sample_navigation_pose(
         return sample_region(TASK_AREA, X_WRef, rng, 1, p_WTarget=p_WTarget, accept=accept)[0]
     except RuntimeError:
         return None
+
+
+def nearest_reference(X_WB, references_WB) -> tuple[np.ndarray, float, float]:
+    """The reference pose (rows of `references_WB`, [x, y, θ]) nearest to the planar pose
+    `X_WB` by position, with the distance (m) and the absolute yaw difference (deg)."""
+    refs = np.asarray(references_WB, dtype=np.float64).reshape(-1, 3)
+    pose = np.asarray(X_WB, dtype=np.float64)
+    dist = np.hypot(refs[:, 0] - pose[0], refs[:, 1] - pose[1])
+    i = int(np.argmin(dist))
+    yaw = np.angle(np.exp(1j * (pose[2] - refs[i, 2])))
+    return refs[i], float(dist[i]), float(abs(np.degrees(yaw)))
 
 
 @dataclass

@@ -36,6 +36,7 @@ from n2m_drake.sequence.core import (
     Stage,
     StageRecord,
     capture_view,
+    nearest_reference,
     points_near,
     robot_scene_contact,
     sample_navigation_pose,
@@ -357,6 +358,11 @@ class Sequencer(LeafSystem):
         if prediction.X_WB is None:
             return self._fail(seq, k, Mode.PREDICT, "no_collision_free_pose")
         rec.predicted_pose = [float(v) for v in prediction.X_WB]
+        references = self.stages[k].task.reference_poses(self.station, self._scratch)
+        ref, rec.reference_dist_m, rec.reference_yaw_deg = nearest_reference(
+            prediction.X_WB, references
+        )
+        rec.reference_pose = [float(v) for v in ref]
         result = self._plan(seq, rec, Mode.REPOSITION, prediction.X_WB, t)
         if not result.success:
             return self._fail(seq, k, Mode.REPOSITION, result.reason)

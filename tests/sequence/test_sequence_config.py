@@ -1,10 +1,12 @@
 """The scenario's sequence and planner sections, the stage checks and the Sankey counts."""
 
+import numpy as np
 import pytest
 
 from n2m_drake.run_sequence import apply_predictor, summarize
 from n2m_drake.scenario import ScenarioError, load_scenario
 from n2m_drake.sequence.builder import check_stages
+from n2m_drake.sequence.core import nearest_reference
 from n2m_drake.sequence.sankey import plot_sankey, sankey_counts
 
 PICK_DROP = "diagrams/pick_drop.yaml"
@@ -90,3 +92,28 @@ def test_sankey_counts_and_summary(tmp_path):
     assert summary["stages"][1]["failed_in"] == {"manipulate": 1}
     plot_sankey(trials, tmp_path / "sankey.png")
     assert (tmp_path / "sankey.png").stat().st_size > 1000
+
+
+def test_summary_reports_how_far_predictions_stood_from_the_reference():
+    trials = [
+        _trial(0, ("success", None), ("success", None)),
+        _trial(1, ("failed", "manipulate"), ("not_reached", None)),
+        _trial(2, ("success", None), ("failed", "manipulate")),
+    ]
+    # pick: 2 cm / 3° (near, succeeded), 30 cm (far, failed), 8 cm but 15° (far, succeeded)
+    for trial, (dist, yaw) in zip(trials, [(0.02, 3.0), (0.30, 1.0), (0.08, 15.0)], strict=True):
+        trial["stages"][0].update(reference_dist_m=dist, reference_yaw_deg=yaw)
+    pick, drop = summarize(trials)["stages"]
+    assert pick["predicted"] == 3 and pick["reference_dist_m_median"] == pytest.approx(0.08)
+    assert pick["reference_yaw_deg_median"] == pytest.approx(3.0)
+    assert (pick["near_reference"], pick["near_reference_successes"]) == (1, 1)
+    assert pick["far_successes"] == 1
+    assert drop == {**drop, "predicted": 0} and "reference_dist_m_median" not in drop
+
+
+def test_nearest_reference_picks_the_closest_mode_and_wraps_yaw():
+    refs = np.array([[0.0, 0.5, np.pi - 0.05], [0.0, -0.5, 0.0]])
+    ref, dist, yaw = nearest_reference([0.1, 0.45, -np.pi + 0.05], refs)
+    np.testing.assert_array_equal(ref, refs[0])
+    assert dist == pytest.approx(np.hypot(0.1, 0.05))
+    assert yaw == pytest.approx(np.degrees(0.1))
