@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import shlex
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -27,6 +29,7 @@ from pydrake.geometry import Meshcat
 from tqdm import tqdm
 
 from n2m_drake.cli import UserError, check_output_dir, positive_int, run_main
+from n2m_drake.cpu import cpu_info
 from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.policies.trials import worker_init
 from n2m_drake.pool import run_pool
@@ -130,8 +133,18 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--meshcat_html", action="store_true", help="write meshcat.html of the first trial"
     )
+    parser.add_argument(
+        "--copy_to", type=Path, default=None,
+        help="also copy scenario.yaml, metrics.json and sankey.png into this folder "
+        "(e.g. artifacts/sequence/pick_drop/n2m, where the README's report reads them)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    command = "python -m n2m_drake.run_sequence " + shlex.join(
+        sys.argv[1:] if argv is None else argv
+    )
     check_output_dir(args.output_dir)
+    if args.copy_to is not None:
+        check_output_dir(args.copy_to, "--copy_to")
     # ScenarioError (a UserError) names the field; run_main prints it as one line.
     scenario = load_scenario(
         filename=args.scenario_file or DIAGRAMS_DIR / f"{args.task}.yaml",
@@ -171,8 +184,13 @@ def main(argv=None) -> int:
     trials.sort(key=lambda m: m["seed"])
     summary = summarize(trials)
     summary["wall_time_s"] = time.perf_counter() - t0
+    summary["command"] = command
+    summary["machine"] = cpu_info()
     write_json(run_dir / "metrics.json", {"summary": summary, "trials": trials})
     plot_sankey(trials, run_dir / "sankey.png", title=f"{scenario.task}, {label}")
+    if args.copy_to is not None:
+        for name in ("scenario.yaml", "metrics.json", "sankey.png"):
+            write_atomic(args.copy_to / name, (run_dir / name).read_bytes())
     print(f"[{scenario.task}] {label}: {summary['successes']}/{summary['trials']} trials done")
     for s in summary["stages"]:
         failed = ", ".join(f"{k} {v}" for k, v in s["reasons"].items()) or "none"

@@ -13,7 +13,7 @@ def test_pick_drop_trial_writes_metrics_and_sankey(tmp_path):
     # whatever the policy does.
     argv = ["--task", "pick_drop", "--seed", "1", "--trials", "1", "--predictor", "!Stay {}",
             "--scenario_text", "{sequence: {manipulate_timeout_s: 0.5}}",
-            "--output_dir", str(tmp_path)]  # fmt: skip
+            "--output_dir", str(tmp_path), "--copy_to", str(tmp_path / "copy")]  # fmt: skip
     assert run_sequence.main(argv) == 0
     (run_dir,) = tmp_path.glob("*/*_pick_drop_Stay_s1")
     assert (run_dir / "scenario.yaml").is_file() and (run_dir / "sankey.png").stat().st_size
@@ -31,3 +31,12 @@ def test_pick_drop_trial_writes_metrics_and_sankey(tmp_path):
         assert drop["outcome"] == "not_reached" and not trial["success"]
     summary = metrics["summary"]
     assert summary["trials"] == 1 and summary["stages"][0]["reached"] == 1
+    # Stay predicts where the base stands: its distance to the reference is recorded.
+    assert pick["reference_dist_m"] > 0 and summary["stages"][0]["predicted"] == 1
+    assert summary["command"].endswith(
+        "--predictor '!Stay {}' --scenario_text "
+        "'{sequence: {manipulate_timeout_s: 0.5}}' "
+        f"--output_dir {tmp_path} --copy_to {tmp_path / 'copy'}"
+    )
+    for name in ("scenario.yaml", "metrics.json", "sankey.png"):
+        assert (tmp_path / "copy" / name).read_bytes() == (run_dir / name).read_bytes()
