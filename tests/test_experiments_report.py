@@ -94,3 +94,20 @@ def test_reposition_table_gives_the_ratio_to_the_oracle_and_modes(tmp_path):
     lines = report.reposition_table(tmp_path)
     assert "| n2m | 8/10 | 0.50–0.95 | 0.80 | [4, 6] |" in lines
     assert "| oracle | 10/10 | 0.70–1.00 | 1.00 | [5, 5] |" in lines
+
+
+def test_sequence_table_lists_stage_successes_reference_distance_and_sankey(tmp_path):
+    stage = {"stage": "pick", "predictor": "N2M", "reached": 20, "successes": 15,
+             "reasons": {"grasp_missed": 5}, "predicted": 20,
+             "reference_dist_m_median": 0.061, "reference_yaw_deg_median": 4.2}  # fmt: skip
+    drop = {"stage": "drop", "predictor": "N2M", "reached": 15, "successes": 12,
+            "reasons": {}, "predicted": 0}  # fmt: skip
+    run = tmp_path / "artifacts/sequence/pick_drop/n2m"
+    summary = {"trials": 20, "successes": 12, "stages": [stage, drop], "command": "rs n2m"}
+    _write(run / "metrics.json", {"summary": summary})
+    (run / "sankey.png").write_bytes(b"png")
+    lines = report.sequence_table(tmp_path)
+    assert "| N2M | 20 | 12/20 | 15/20 | 0.06 m, 4° | 12/15 | — | pick: grasp_missed ×5 |" in lines
+    assert "- `rs n2m`" in lines
+    assert "![pick_drop n2m](artifacts/sequence/pick_drop/n2m/sankey.png)" in lines
+    assert report.sequence_table(tmp_path / "none") == ["_No sequence runs yet._"]

@@ -10,7 +10,8 @@
   and ``.eval.json`` (``n2m.evaluate``),
 - ``artifacts/checkpoints/ablation/<task>_<variant>.pt`` with the same files, and the
   encoders' ``artifacts/checkpoints/pretrained/<run>/metrics.json`` (``n2m.pretrain``),
-- ``artifacts/reposition/<task>.json`` (``experiments.reposition``).
+- ``artifacts/reposition/<task>.json`` (``experiments.reposition``),
+- ``artifacts/sequence/<task>/<name>/`` (``run_sequence --copy_to``).
 
 Each table names the command that produced its numbers.
 """
@@ -290,6 +291,51 @@ def reposition_table(root: Path) -> list[str]:
     return lines or ["_No reposition trials yet._"]
 
 
+def sequence_table(root: Path) -> list[str]:
+    """The full job (`run_sequence --copy_to artifacts/sequence/<task>/<name>`): per
+    predictor, stage successes over the trials, where the predicted pose stood from the
+    reference, the failures and the Sankey diagram of stage outcomes."""
+    lines = []
+    for task_dir in sorted(p for p in (root / "artifacts" / "sequence").glob("*") if p.is_dir()):
+        runs = [(d, _load(d / "metrics.json")) for d in sorted(task_dir.iterdir())]
+        runs = [(d, m) for d, m in runs if m]
+        if not runs:
+            continue
+        stages = [s["stage"] for s in runs[0][1]["summary"]["stages"]]
+        lines += [
+            f"**{task_dir.name}**",
+            "",
+            "| predictor | trials | all stages | "
+            + " | ".join(f"{s}: succeeded / reached | {s}: pose → reference" for s in stages)
+            + " | failures |",
+            "|---|---|---|" + "---|---|" * len(stages) + "---|",
+        ]
+        for _, m in runs:
+            summary = m["summary"]
+            cells = [summary["stages"][0]["predictor"], str(summary["trials"]),
+                     f"{summary['successes']}/{summary['trials']}"]  # fmt: skip
+            reasons = []
+            for s in summary["stages"]:
+                cells.append(f"{s['successes']}/{s['reached']}")
+                cells.append(
+                    f"{s['reference_dist_m_median']:.2f} m, {s['reference_yaw_deg_median']:.0f}°"
+                    if s.get("predicted")
+                    else "—"
+                )
+                reasons += [f"{s['stage']}: {r} ×{n}" for r, n in s["reasons"].items()]
+            lines.append(f"| {' | '.join(cells)} | {'; '.join(reasons) or 'none'} |")
+        lines += ["", "Commands (trial i uses seed `seed + i`):", ""]
+        lines += [f"- `{m['summary'].get('command', '')}`" for _, m in runs]
+        lines += [""]
+        lines += [
+            f"![{task_dir.name} {d.name}]({(d / 'sankey.png').relative_to(root)})"
+            for d, _ in runs
+            if (d / "sankey.png").is_file()
+        ]
+        lines.append("")
+    return lines or ["_No sequence runs yet._"]
+
+
 def render(root: Path = REPO_ROOT) -> str:
     lines = ["### Benchmarks", "", *bench_table(_load(root / "artifacts" / "bench.json")), ""]
     lines += ["### Learned policies at their reference pose", "", *policy_table(root), ""]
@@ -297,6 +343,7 @@ def render(root: Path = REPO_ROOT) -> str:
     lines += ["", "### N2M: held-out evaluation of the shipped checkpoints", "", *n2m_table(root)]
     lines += ["", "### N2M: self-supervised pretraining ablation", "", *pretraining_table(root)]
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
+    lines += ["", "### The full job: navigate → reposition → manipulate", "", *sequence_table(root)]
     return "\n".join(lines).rstrip() + "\n"
 
 
