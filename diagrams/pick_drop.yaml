@@ -28,7 +28,9 @@ directives:
     X_PC: {translation: [1.5, -1.5, 0.0], rotation: !Rpy {deg: [0, 0, 180]}}
 randomization:
 - {model: table, x_m: [-0.5, 0.5], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
-- {model: chip_box, x_m: [-0.05, 0.25], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
+# The box in the pick task's band (diagrams/pick.yaml: 0.15-0.35 m behind the front edge, the
+# reference pose clear of the table), so the pick policy and N2M were trained on such layouts.
+- {model: chip_box, x_m: [0.0, 0.20], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
 - {model: trash_bin, x_m: [-0.5, 0.5], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
 # Each stage names its predictor (an N2M checkpoint must be trained for that stage's task)
 # and its policy (empty: artifacts/policies/<task>/cnn.pt). Swap every stage's predictor at
