@@ -111,3 +111,29 @@ def test_sequence_table_lists_stage_successes_reference_distance_and_sankey(tmp_
     assert "- `rs n2m`" in lines
     assert "![pick_drop n2m](artifacts/sequence/pick_drop/n2m/sankey.png)" in lines
     assert report.sequence_table(tmp_path / "none") == ["_No sequence runs yet._"]
+
+
+def test_view_source_table_sets_the_simulator_views_beside_the_shipped_ones(tmp_path):
+    real = {"input": "real head-camera captures", "nll_mean": -1.0,
+            "n2m_dist_label_m_median": 0.2, "n2m_yaw_to_label_deg_median": 9.0,
+            "reference_dist_label_m_median": 0.14, "render_gap_m_median": 0.16,
+            "render_gap_deg_median": 8.0, "capture_shift_prediction_m_median": 0.03}  # fmt: skip
+    assert report.view_source_table(tmp_path) == ["_No training-view comparison yet._"]
+    _checkpoint(tmp_path, "pick", real)
+    _checkpoint(
+        tmp_path, "views/pick_simulator", {**real, "task": "pick", "n2m_dist_label_m_median": 0.15}
+    )
+    ckpt = tmp_path / "artifacts/checkpoints"
+    _write(ckpt / "pick.config.json", {"augment": {"view_source": "stitched"}})
+    _write(ckpt / "views/pick_simulator.config.json", {"augment": {"view_source": "simulator"}})
+    trials = {"n2m": {"successes": 27, "trials": 50}, "oracle": {"successes": 50, "trials": 50}}
+    _write(tmp_path / "artifacts/reposition/pick.json", {"summary": trials, "command": "rp"})
+    _write(tmp_path / "artifacts/reposition/views/pick_simulator.json",
+           {"summary": {"n2m": {"successes": 45, "trials": 50}}, "command": "rs"})  # fmt: skip
+    lines = report.view_source_table(tmp_path)
+    shipped = next(line for line in lines if "| stitched (shipped) |" in line)
+    assert "0.200 m, 9.0° (0.140 m)" in shipped and "| 27/50 (0.54 × oracle) |" in shipped
+    sim = next(line for line in lines if "| simulator |" in line)
+    # The single-predictor run takes the oracle of the task's full comparison.
+    assert "0.150 m" in sim and "| 45/50 (0.90 × oracle) |" in sim
+    assert "- artifacts/checkpoints/views/pick_simulator.pt closed loop: `rs`" in lines

@@ -263,11 +263,74 @@ def pretraining_table(root: Path) -> list[str]:
     ]
 
 
+def view_source_table(root: Path) -> list[str]:
+    """N2M trained on the paper's augmentation (S re-rendered) vs the simulator's head camera
+    at the same viewpoints: the shipped checkpoint and ``artifacts/checkpoints/views/<task>_
+    <source>.pt``, each with its real-capture evaluation and, where run, its closed-loop
+    trials (``artifacts/reposition/<task>.json`` for the shipped one,
+    ``artifacts/reposition/views/<task>_<source>.json`` for the others)."""
+    ckpt, repo = root / "artifacts" / "checkpoints", root / "artifacts" / "reposition"
+    candidates = [(p, repo / f"{p.stem}.json") for p in sorted(ckpt.glob("*.pt"))]
+    candidates += [(p, repo / "views" / f"{p.stem}.json") for p in sorted(ckpt.glob("views/*.pt"))]
+    rows, commands = [], []
+    for path, trials_path in candidates:
+        train, config, ev = (
+            _load(path.with_suffix(x)) for x in (".metrics.json", ".config.json", ".eval.json")
+        )
+        if not (train and config and ev) or not ev["summary"].get("input", "").startswith("real"):
+            continue  # only checkpoints evaluated on real captures
+        e, trials = ev["summary"], _load(trials_path)
+        closed = "—"
+        if trials:
+            n2m = trials["summary"]["n2m"]
+            oracle = trials["summary"].get("oracle") or _oracle(repo / f"{e['task']}.json")
+            ratio = f" ({n2m['successes'] / oracle['successes']:.2f} × oracle)" if oracle else ""
+            closed = f"{n2m['successes']}/{n2m['trials']}{ratio}"
+            commands.append(
+                f"- {path.relative_to(root)} closed loop: `{trials.get('command', '')}`"
+            )
+        shipped = "" if path.parent.name == "views" else " (shipped)"
+        rows.append(
+            f"| {e['task']} | {config['augment'].get('view_source', 'stitched')}{shipped} | "
+            f"{train['epochs_done']} ({train['train_seconds'] / 60:.0f} min) | "
+            f"{e['nll_mean']:.2f} | {e['n2m_dist_label_m_median']:.3f} m, "
+            f"{e['n2m_yaw_to_label_deg_median']:.1f}° "
+            f"({e['reference_dist_label_m_median']:.3f} m) | "
+            f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° | "
+            f"{_fmt(e.get('capture_shift_prediction_m_median'), 3, ' m')} | {closed} |"
+        )
+        commands.append(
+            f"- {path.relative_to(root)}: `{train.get('command', '')}`; `{e.get('command', '')}`"
+        )
+    if not any("views" in line for line in commands):
+        return ["_No training-view comparison yet._"]
+    return [
+        "The same rollouts, split and encoder initialisation; only the training views differ:",
+        "S re-rendered at the kept viewpoints (`stitched`, the paper's augmentation) or the",
+        "simulator's head camera captured there (`simulator`, `n2m.train --view_source",
+        "simulator`: what the robot would really see, the upper bound). Evaluated on real",
+        "captures at navigation poses of held-out scenes; closed loop: the policy from the",
+        "predicted pose in unseen scenes (`experiments.reposition`).",
+        "",
+        "| task | training views | epochs (time) | NLL (real) | N2M → own label (reference → "
+        "label) | real vs re-rendered prediction | capture shift 0.3 m → moves | closed loop |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        *commands,
+    ]
+
+
+def _oracle(path: Path) -> dict | None:
+    m = _load(path)
+    return m["summary"].get("oracle") if m else None
+
+
 def reposition_table(root: Path) -> list[str]:
     """Closed-loop trials (`experiments.reposition`): the policy from each predictor's pose."""
     lines = []
     for path in sorted((root / "artifacts" / "reposition").glob("*.json")):
-        m = _load(path)
+        m = _load(path)  # views/: single-predictor runs, in the training-view table
         lines += [f"**{m['task']}** ({m['policy']}) — `{m.get('command', '')}`", ""]
         oracle = m["summary"].get("oracle")
         modes = any("mode_counts" in r for r in m["summary"].values())
@@ -342,6 +405,7 @@ def render(root: Path = REPO_ROOT) -> str:
     lines += ["### Pose sensitivity (success maps)", "", *success_map_lines(root)]
     lines += ["", "### N2M: held-out evaluation of the shipped checkpoints", "", *n2m_table(root)]
     lines += ["", "### N2M: self-supervised pretraining ablation", "", *pretraining_table(root)]
+    lines += ["", "### N2M: training views, re-rendered vs simulated", "", *view_source_table(root)]
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
     lines += ["", "### The full job: navigate → reposition → manipulate", "", *sequence_table(root)]
     return "\n".join(lines).rstrip() + "\n"
