@@ -185,6 +185,7 @@ def main(argv=None) -> int:
     summary = summarize(trials)
     summary["wall_time_s"] = time.perf_counter() - t0
     summary["command"] = command
+    summary["task"] = scenario.task
     summary["machine"] = cpu_info()
     write_json(run_dir / "metrics.json", {"summary": summary, "trials": trials})
     plot_sankey(trials, run_dir / "sankey.png", title=f"{scenario.task}, {label}")

@@ -7,7 +7,10 @@ number of trials; a trial that fails a stage ends there.
 
 from __future__ import annotations
 
+import argparse
+import json
 from collections import Counter
+from pathlib import Path
 
 import matplotlib
 
@@ -81,7 +84,9 @@ def plot_sankey(trials: list[dict], path, title: str = "") -> None:
     in_cursor = dict(out_cursor)
     s = np.linspace(0.0, 1.0, 50)
     smooth = 3 * s**2 - 2 * s**3
-    for (c, src, dst), count in sorted(links.items(), key=lambda kv: (kv[0][0], kv[0][2])):
+    # Leave each node in the order of the nodes the bands go to, so that bands do not cross.
+    by_target = sorted(links.items(), key=lambda kv: (kv[0][0], spans[(kv[0][0] + 1, kv[0][2])][0]))
+    for (c, src, dst), count in by_target:
         y0 = out_cursor[(c, src)]
         y1 = in_cursor[(c + 1, dst)]
         out_cursor[(c, src)] += count
@@ -97,3 +102,23 @@ def plot_sankey(trials: list[dict], path, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def main(argv=None) -> int:
+    """``python -m n2m_drake.sequence.sankey RUN_DIR…``: redraws each run directory's
+    ``sankey.png`` from its ``metrics.json`` (e.g. after a change to the drawing)."""
+    parser = argparse.ArgumentParser(prog="python -m n2m_drake.sequence.sankey")
+    parser.add_argument("run_dirs", nargs="+", type=Path)
+    args = parser.parse_args(argv)
+    for run_dir in args.run_dirs:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        summary = metrics["summary"]
+        label = "+".join(dict.fromkeys(s["predictor"] for s in summary["stages"]))
+        task = summary.get("task", "_".join(s["stage"] for s in summary["stages"]))
+        plot_sankey(metrics["trials"], run_dir / "sankey.png", title=f"{task}, {label}")
+        print(f"redrew {run_dir / 'sankey.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

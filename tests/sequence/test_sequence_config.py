@@ -1,10 +1,13 @@
 """The scenario's sequence and planner sections, the stage checks and the Sankey counts."""
 
+import json
+
 import numpy as np
 import pytest
 
 from n2m_drake.run_sequence import apply_predictor, summarize
 from n2m_drake.scenario import ScenarioError, load_scenario
+from n2m_drake.sequence import sankey
 from n2m_drake.sequence.builder import check_stages
 from n2m_drake.sequence.core import nearest_reference
 from n2m_drake.sequence.sankey import plot_sankey, sankey_counts
@@ -92,6 +95,13 @@ def test_sankey_counts_and_summary(tmp_path):
     assert summary["stages"][1]["failed_in"] == {"manipulate": 1}
     plot_sankey(trials, tmp_path / "sankey.png")
     assert (tmp_path / "sankey.png").stat().st_size > 1000
+    # Redrawn from a run directory's metrics.json: the same picture.
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text(json.dumps({"summary": summary, "trials": trials}))
+    assert sankey.main([str(run)]) == 0
+    plot_sankey(trials, tmp_path / "titled.png", title="pick_drop, Stay")
+    assert (run / "sankey.png").read_bytes() == (tmp_path / "titled.png").read_bytes()
 
 
 def test_summary_reports_how_far_predictions_stood_from_the_reference():
