@@ -42,7 +42,7 @@ from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose, se2_inverse
 from n2m_drake.n2m.data.render import RenderParams, SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
-from n2m_drake.n2m.inference import N2MInference
+from n2m_drake.n2m.inference import InferenceConfig, N2MInference
 from n2m_drake.n2m.model import load_checkpoint
 from n2m_drake.perception.stitch import wrap_angle
 from n2m_drake.policies.rollout import (
@@ -122,7 +122,7 @@ def evaluate(
     re-rendered input at the same poses beside them (see the module docstring)."""
     loaded = load_checkpoint(checkpoint)
     augment = _augment_config(loaded.extra)
-    inference = N2MInference(loaded.model)
+    inference = N2MInference(loaded.model, InferenceConfig.for_checkpoint(loaded.extra))
     manifest = read_manifest(data)
     successes = [e for e in manifest["rollouts"] if e["success"] and e.get("file")]
     loaded_successes = [load_rollout(data / e["file"]) for e in successes]

@@ -35,7 +35,7 @@ from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
-from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask
+from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask, workspace_mask
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 
 
@@ -58,6 +58,8 @@ class InferenceConfig:
         bf16: run the network under bf16 autocast; by default only where the CPU runs bf16
             natively (`n2m_drake.cpu.native_bf16`), fp32 elsewhere.
         seed: seeds the point draw and the mixture samples (the same input gives the same pose).
+        crop_radius_m, crop_min_height_m: the workspace crop (`AugmentConfig`'s, which
+            `for_checkpoint` copies): points farther from the base or lower are dropped first.
     """
 
     voxel_m: float = 0.02
@@ -70,6 +72,21 @@ class InferenceConfig:
     occupancy_max_height_m: float = 2.0
     bf16: bool = field(default_factory=native_bf16)
     seed: int = 0
+    crop_radius_m: float | None = None
+    crop_min_height_m: float | None = None
+
+    @classmethod
+    def for_checkpoint(cls, extra: dict, **overrides) -> InferenceConfig:
+        """The settings a checkpoint was trained with (its ``augment`` entry: voxel size,
+        number of points, workspace crop), with `overrides`."""
+        augment = extra.get("augment", {})
+        fields = {
+            "voxel_m": augment.get("voxel_m", cls.voxel_m),
+            "num_points": augment.get("num_points", cls.num_points),
+            "crop_radius_m": augment.get("crop_radius_m"),
+            "crop_min_height_m": augment.get("crop_min_height_m"),
+        }
+        return cls(**(fields | overrides))
 
 
 @dataclass
@@ -143,8 +160,10 @@ class N2MInference:
 
     @classmethod
     def from_checkpoint(cls, path, config: InferenceConfig | None = None) -> N2MInference:
-        """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`)."""
-        return cls(load_checkpoint(path).model, config)
+        """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`);
+        without `config`, with the settings it was trained with (`for_checkpoint`)."""
+        loaded = load_checkpoint(path)
+        return cls(loaded.model, config or InferenceConfig.for_checkpoint(loaded.extra))
 
     def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray) -> np.ndarray:
         """The network's input: (num_points, 6) float32, xyz in B and rgb in [0, 1].
@@ -159,6 +178,15 @@ class N2MInference:
         if len(cloud_W) == 0:
             raise ValueError("N2M inference: the observation cloud is empty")
         rng = np.random.default_rng(c.seed)
+        if c.crop_radius_m is not None or c.crop_min_height_m is not None:
+            cloud_W = cloud_W.select(
+                workspace_mask(cloud_W.xyz, X_WB, c.crop_radius_m, c.crop_min_height_m)
+            )
+            if len(cloud_W) == 0:
+                raise ValueError(
+                    f"N2M inference: nothing of the observation lies within the workspace crop "
+                    f"({c.crop_radius_m} m of the base, above {c.crop_min_height_m} m)"
+                )
         if c.voxel_m:
             voxels = VoxelGrid(cloud_W, c.voxel_m)
             pick = _draw(rng, voxels.num_voxels, c.num_points)

@@ -482,6 +482,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--translation_m", type=float, default=0.3, help="random planar translation radius"
     )
+    parser.add_argument(
+        "--crop_radius_m",
+        type=positive_float,
+        default=None,
+        help="workspace crop: keep points within this distance of the base (off by default)",
+    )
+    parser.add_argument(
+        "--crop_min_height_m", type=float, default=None,
+        help="workspace crop: drop points lower than this (the floor; off by default)",
+    )  # fmt: skip
     parser.add_argument("--val_fraction", type=float, default=0.2)
     parser.add_argument(
         "--max_rollouts", type=positive_int, help="use the first N successful rollouts"
@@ -531,6 +541,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             view_source=args.view_source,
             rotation_half_range_deg=args.rotation_deg,
             translation_radius_m=args.translation_m,
+            crop_radius_m=args.crop_radius_m,
+            crop_min_height_m=args.crop_min_height_m,
             seed=args.seed,
         ),
         epochs=debug.get("epochs", args.epochs),

@@ -220,3 +220,20 @@ def crop_box(
     xyz = cloud.xyz.astype(np.float64)
     keep = np.all((xyz >= lower) & (xyz <= upper), axis=1)
     return cloud.select(keep)
+
+
+def workspace_mask(
+    xyz_W: np.ndarray, p_W: np.ndarray, radius_m: float | None, min_height_m: float | None
+) -> np.ndarray:
+    """(N,) bool: the points within `radius_m` of `p_W` in the horizontal plane and at least
+    `min_height_m` above the floor (world z); None leaves that bound off. N2M's input crop:
+    a head-camera view is ~50 % floor and ~20 % far walls, and the few voxels of a small
+    target would otherwise be a ~0.1 % share of the drawn points."""
+    xyz = np.asarray(xyz_W).reshape(-1, 3)
+    keep = np.ones(len(xyz), dtype=bool)
+    if min_height_m is not None:
+        keep &= xyz[:, 2] >= min_height_m
+    if radius_m is not None:
+        dx, dy = xyz[:, 0] - p_W[0], xyz[:, 1] - p_W[1]
+        keep &= dx * dx + dy * dy <= radius_m * radius_m
+    return keep

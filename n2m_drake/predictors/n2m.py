@@ -37,12 +37,8 @@ class N2MPredictor:
         trained_for = loaded.extra.get("task")
         if task is not None and trained_for is not None and trained_for not in stages(task):
             raise ValueError(f"{path} was trained for task {trained_for!r}, not {task!r}")
-        augment = loaded.extra.get("augment", {})
-        inference = InferenceConfig(
-            voxel_m=augment.get("voxel_m", InferenceConfig.voxel_m),
-            num_points=augment.get("num_points", InferenceConfig.num_points),
-            num_samples=config.num_samples,
-            seed=config.seed,
+        inference = InferenceConfig.for_checkpoint(
+            loaded.extra, num_samples=config.num_samples, seed=config.seed
         )
         self.checkpoint = path
         self.inference = N2MInference(loaded.model, inference)

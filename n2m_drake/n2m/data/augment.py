@@ -37,7 +37,7 @@ from n2m_drake.n2m.data.render import (
     snap_to_pixel_rays,
 )
 from n2m_drake.perception.cloud import PointCloudXYZRGB
-from n2m_drake.perception.filters import voxel_downsample
+from n2m_drake.perception.filters import voxel_downsample, workspace_mask
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 from n2m_drake.perception.stitch import wrap_angle
 
@@ -78,6 +78,10 @@ class AugmentConfig:
             z-buffer (the paper's augmentation, the default) — or ``"simulator"`` — the head
             camera captured at that viewpoint in the rollout's rebuilt scene
             (`n2m.data.sim_views`: the upper bound, what the robot would really see there).
+        crop_radius_m, crop_min_height_m: the workspace crop applied to each view before
+            anything else (`perception.filters.workspace_mask`): only points within this
+            horizontal distance of the viewpoint's base and this high above the floor are
+            kept (None: off, the paper's input). Inference applies the checkpoint's crop.
     """
 
     num_viewpoints: int = 300
@@ -99,6 +103,8 @@ class AugmentConfig:
     color_noise: float = 0.02
     seed: int = 0
     view_source: str = "stitched"
+    crop_radius_m: float | None = None
+    crop_min_height_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.view_source not in VIEW_SOURCES:
@@ -115,6 +121,10 @@ class AugmentConfig:
                 raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.voxel_m is not None and not self.voxel_m > 0:
             raise ValueError(f"AugmentConfig.voxel_m must be > 0 or None, got {self.voxel_m}")
+        if self.crop_radius_m is not None and not self.crop_radius_m > 0:
+            raise ValueError(
+                f"AugmentConfig.crop_radius_m must be > 0 or None, got {self.crop_radius_m}"
+            )
 
 
 # -- planar transforms ------------------------------------------------------------------------
@@ -295,8 +305,16 @@ def make_sample(
             raise ValueError("make_sample: snap_to_pixel_rays needs the view's pixels and camera")
         X_WC = camera_poses_W(np.asarray(X_WB_view)[None], camera.X_BC)[0]
         xyz_W = snap_to_pixel_rays(xyz_W, pixels, X_WC, camera.intrinsics)
-    xyz_F = se2_apply(X_FW, xyz_W).astype(np.float32)
     rgb = cloud_W.rgb[view_indices]
+    if config.crop_radius_m is not None or config.crop_min_height_m is not None:
+        keep = workspace_mask(xyz_W, X_WB_view, config.crop_radius_m, config.crop_min_height_m)
+        if not keep.any():
+            raise ValueError(
+                f"make_sample: nothing of the view at {np.round(X_WB_view, 3).tolist()} lies "
+                f"within the crop ({config.crop_radius_m} m, above {config.crop_min_height_m} m)"
+            )
+        xyz_W, rgb = xyz_W[keep], rgb[keep]
+    xyz_F = se2_apply(X_FW, xyz_W).astype(np.float32)
     if config.voxel_m is not None:
         filtered = voxel_downsample(PointCloudXYZRGB(xyz_F, rgb), config.voxel_m)
         xyz_F, rgb = filtered.xyz, filtered.rgb
