@@ -1,6 +1,7 @@
 """Reposition trials: the predicted pose is where the policy starts, in the same scene."""
 
 import json
+import shutil
 
 import pytest
 
@@ -64,3 +65,15 @@ def test_resume_redoes_nothing_and_refuses_other_parameters(tmp_path, monkeypatc
     assert json.loads(out.read_text())["summary"]["oracle"]["trials"] == 5
     with pytest.raises(UserError, match="same parameters"):
         reposition.run("pick", ["oracle"], 5, 6, "expert", **kwargs)
+
+
+def test_a_retrained_policy_at_the_same_path_does_not_resume(tmp_path, monkeypatch):
+    monkeypatch.setattr(reposition, "run_reposition_trial", lambda t: _row(t.index, oracle=(1, 0)))
+    policy = tmp_path / "cnn.pt"
+    shutil.copyfile("artifacts/policies/pick/cnn.pt", policy)
+    out = tmp_path / "r.json"
+    reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=1, output=out)
+    reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=1, output=out)  # resumes
+    shutil.copyfile("artifacts/policies/drop/cnn.pt", policy)  # another network, same path
+    with pytest.raises(UserError, match="same parameters"):
+        reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=1, output=out)

@@ -26,6 +26,7 @@ which mode each predicted pose went to.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -155,6 +156,10 @@ def summarize(rows: list[dict], predictors, num_modes: int = 1) -> dict:
     return summary
 
 
+def _digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
 def run(
     task_name: str,
     predictors: list[str],
@@ -179,6 +184,12 @@ def run(
         "seed": seed,
         "checkpoint": checkpoint or f"artifacts/checkpoints/{task_name}.pt",
     }
+    # The files' contents, not only their paths: a retrained checkpoint or policy at the same
+    # path must not resume (and silently keep) trials of the old one.
+    if "n2m" in predictors:
+        params["checkpoint_sha256"] = _digest(repo_path(params["checkpoint"]))
+    if spec.kind == "learned":
+        params["policy_sha256"] = _digest(repo_path(policy))
     rows: dict[int, dict] = {}
     if output is not None and output.is_file() and output.stat().st_size > 0:
         previous = json.loads(output.read_text())
