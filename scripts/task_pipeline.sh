@@ -7,7 +7,8 @@
 #   STAGES="n2m_train n2m_eval" scripts/task_pipeline.sh pick
 #
 # Sizes (environment, defaults below): DEMOS, POLICY_EPOCHS, POLICY_MINUTES, SUCCESSES,
-# N2M_ITEMS, N2M_MINUTES, TRIALS, PRETRAINED (an encoder.pt, optional). Results land in
+# N2M_ITEMS, N2M_MINUTES, TRIALS, PRETRAINED (an encoder.pt, optional), N2M_TRAIN_ARGS (more
+# n2m.train flags, e.g. "--view_source simulator --crop_radius_m 3.5"). Results land in
 # artifacts/ (small, committed) and outputs/ (large, ignored). Every command is printed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -70,7 +71,7 @@ fi
 if want n2m_train && [ ! -f "$DONE.n2m_train.done" ]; then
   run $PY -m n2m_drake.n2m.train --task "$TASK" --data "$ROLLOUTS" \
     --items_per_epoch "$N2M_ITEMS" --max_minutes "$N2M_MINUTES" --no_progress \
-    --copy_to "$CHECKPOINT" ${PRETRAINED:+--pretrained "$PRETRAINED"}
+    --copy_to "$CHECKPOINT" ${PRETRAINED:+--pretrained "$PRETRAINED"} ${N2M_TRAIN_ARGS:-}
   touch "$DONE.n2m_train.done"
 fi
 
