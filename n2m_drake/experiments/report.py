@@ -290,8 +290,15 @@ def view_source_table(root: Path) -> list[str]:
                 f"- {path.relative_to(root)} closed loop: `{trials.get('command', '')}`"
             )
         shipped = "" if path.parent.name == "views" else " (shipped)"
+        augment = config["augment"]
+        crop = (
+            f"{_fmt(augment.get('crop_radius_m'), 1, ' m')}, "
+            f"above {_fmt(augment.get('crop_min_height_m'), 2, ' m')}"
+            if augment.get("crop_radius_m") or augment.get("crop_min_height_m")
+            else "off"
+        )
         rows.append(
-            f"| {e['task']} | {config['augment'].get('view_source', 'stitched')}{shipped} | "
+            f"| {e['task']} | {augment.get('view_source', 'stitched')}{shipped} | {crop} | "
             f"{train['epochs_done']} ({train['train_seconds'] / 60:.0f} min) | "
             f"{e['nll_mean']:.2f} | {e['n2m_dist_label_m_median']:.3f} m, "
             f"{e['n2m_yaw_to_label_deg_median']:.1f}° "
@@ -305,16 +312,18 @@ def view_source_table(root: Path) -> list[str]:
     if not any("views" in line for line in commands):
         return ["_No training-view comparison yet._"]
     return [
-        "The same rollouts, split and encoder initialisation; only the training views differ:",
-        "S re-rendered at the kept viewpoints (`stitched`, the paper's augmentation) or the",
+        "The same rollouts, split and encoder initialisation; the training views differ — S",
+        "re-rendered at the kept viewpoints (`stitched`, the paper's augmentation) or the",
         "simulator's head camera captured there (`simulator`, `n2m.train --view_source",
-        "simulator`: what the robot would really see, the upper bound). Evaluated on real",
-        "captures at navigation poses of held-out scenes; closed loop: the policy from the",
-        "predicted pose in unseen scenes (`experiments.reposition`).",
+        "simulator`: what the robot would really see, the upper bound) — and so does the",
+        "workspace crop (`--crop_radius_m`, `--crop_min_height_m`); each run trained to its time",
+        "cap. Evaluated on real captures at navigation poses of held-out scenes; closed loop: the",
+        "policy from the predicted pose in unseen scenes (`experiments.reposition`).",
         "",
-        "| task | training views | epochs (time) | NLL (real) | N2M → own label (reference → "
-        "label) | real vs re-rendered prediction | capture shift 0.3 m → moves | closed loop |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | training views | workspace crop | epochs (time) | NLL (real) | N2M → own label "
+        "(reference → label) | real vs re-rendered prediction | capture shift 0.3 m → moves | "
+        "closed loop |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         *commands,
