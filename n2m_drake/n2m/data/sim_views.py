@@ -76,7 +76,7 @@ class SimulatorViews:
         """Reads the cache entry for (rollout file, poses, voxel size), else captures and
         writes it atomically (a bad entry is recaptured)."""
         job = ViewJob(Path(cache_dir), Path(rollout_file), task_name, int(seed), poses_WB, voxel_m)
-        return _load(job) or _capture(job)
+        return _load_or_capture(job)
 
     @classmethod
     def load_or_capture_all(cls, jobs: list[ViewJob], workers: int = 1) -> list[SimulatorViews]:
@@ -89,7 +89,7 @@ class SimulatorViews:
             run_pool(
                 _capture_entry, lambda _: next(queue, None), lambda job, _: None, workers=workers
             )
-        return [_load(job) or _capture(job) for job in jobs]
+        return [_load_or_capture(job) for job in jobs]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +122,11 @@ def _load(job: ViewJob) -> SimulatorViews | None:
     if len(offsets) == len(job.poses_WB) + 1 and points.shape == (offsets[-1], 6):
         return SimulatorViews(points, offsets)
     return None
+
+
+def _load_or_capture(job: ViewJob) -> SimulatorViews:
+    views = _load(job)  # `is None`, not falsiness: a rollout with no kept viewpoint has len 0
+    return _capture(job) if views is None else views
 
 
 def _capture(job: ViewJob) -> SimulatorViews:
