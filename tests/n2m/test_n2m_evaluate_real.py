@@ -116,7 +116,10 @@ def test_simulator_views_are_the_head_camera_at_the_kept_viewpoints(pick_rollout
     np.testing.assert_array_equal(again.view_cloud(r, k).xyz, view.xyz)
 
 
-def test_simulator_views_captured_in_parallel_are_the_serial_ones(pick_rollouts, tmp_path):
+def test_simulator_views_captured_in_parallel_are_the_serial_ones(
+    pick_rollouts, tmp_path, monkeypatch
+):
+    from n2m_drake.n2m.data import sim_views
     from n2m_drake.n2m.data.augment import AugmentConfig
     from n2m_drake.n2m.data.dataset import N2MDataset
 
@@ -131,12 +134,13 @@ def test_simulator_views_captured_in_parallel_are_the_serial_ones(pick_rollouts,
     assert len(serial.rollouts) >= 2 and len(parallel) == len(serial)
     for r, views in enumerate(serial.views):
         for k in range(len(views.poses_WB)):
-            np.testing.assert_array_equal(
-                parallel.view_cloud(r, k).xyz, serial.view_cloud(r, k).xyz
-            )
-            np.testing.assert_array_equal(
-                parallel.view_cloud(r, k).rgb, serial.view_cloud(r, k).rgb
-            )
+            a, b = parallel.view_cloud(r, k), serial.view_cloud(r, k)
+            np.testing.assert_array_equal(a.xyz, b.xyz)
+            np.testing.assert_array_equal(a.rgb, b.rgb)
+    # With 4 candidates some rollout keeps no viewpoint: its (empty) entry is read, too.
+    assert min(len(v.poses_WB) for v in serial.views) == 0
+    monkeypatch.setattr(sim_views, "capture_views", lambda *a, **k: pytest.fail("recaptured"))
+    N2MDataset(pick_rollouts, split="all", config=config, cache_dir=tmp_path / "serial")
 
 
 def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_rollouts, tmp_path):
