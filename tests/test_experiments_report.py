@@ -131,11 +131,11 @@ def test_view_source_table_sets_the_simulator_views_beside_the_shipped_ones(tmp_
     trials = {"n2m": {"successes": 27, "trials": 50}, "oracle": {"successes": 50, "trials": 50}}
     _write(tmp_path / "artifacts/reposition/pick.json", {"summary": trials, "command": "rp"})
     _write(tmp_path / "artifacts/reposition/views/pick_simulator.json",
-           {"summary": {"n2m": {"successes": 45, "trials": 50}}, "command": "rs"})  # fmt: skip
+           {"summary": {"n2m": {"successes": 18, "trials": 20}}, "command": "rs"})  # fmt: skip
     lines = report.view_source_table(tmp_path)
     shipped = next(line for line in lines if "| stitched (shipped) | off |" in line)
     assert "0.200 m, 9.0° (0.140 m)" in shipped and "| 27/50 (0.54 × oracle) |" in shipped
     sim = next(line for line in lines if "| simulator | 3.5 m, above 0.03 m |" in line)
     # The single-predictor run takes the oracle of the task's full comparison.
-    assert "0.150 m" in sim and "| 45/50 (0.90 × oracle) |" in sim
+    assert "0.150 m" in sim and "| 18/20 (0.90 × oracle) |" in sim  # rates, 20 vs 50 trials
     assert "- artifacts/checkpoints/views/pick_simulator.pt closed loop: `rs`" in lines

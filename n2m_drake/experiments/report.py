@@ -284,7 +284,10 @@ def view_source_table(root: Path) -> list[str]:
         if trials:
             n2m = trials["summary"]["n2m"]
             oracle = trials["summary"].get("oracle") or _oracle(repo / f"{e['task']}.json")
-            ratio = f" ({n2m['successes'] / oracle['successes']:.2f} × oracle)" if oracle else ""
+            ratio = ""
+            if oracle and oracle["successes"] and n2m["trials"]:  # rates: trial counts may differ
+                rate = (n2m["successes"] / n2m["trials"]) / (oracle["successes"] / oracle["trials"])
+                ratio = f" ({rate:.2f} × oracle)"
             closed = f"{n2m['successes']}/{n2m['trials']}{ratio}"
             commands.append(
                 f"- {path.relative_to(root)} closed loop: `{trials.get('command', '')}`"
@@ -318,7 +321,9 @@ def view_source_table(root: Path) -> list[str]:
         "simulator`: what the robot would really see, the upper bound) — and so does the",
         "workspace crop (`--crop_radius_m`, `--crop_min_height_m`); each run trained to its time",
         "cap. Evaluated on real captures at navigation poses of held-out scenes; closed loop: the",
-        "policy from the predicted pose in unseen scenes (`experiments.reposition`).",
+        "policy from the predicted pose in unseen scenes (`experiments.reposition`; a run of N2M",
+        "alone is compared with the oracle's success rate in the task's full comparison). The",
+        "uncropped checkpoint was shipped before; its files moved to `views/` as they were.",
         "",
         "| task | training views | workspace crop | epochs (time) | NLL (real) | N2M → own label "
         "(reference → label) | real vs re-rendered prediction | capture shift 0.3 m → moves | "
