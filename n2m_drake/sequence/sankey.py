@@ -18,6 +18,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 (after the backend choice)
 import numpy as np  # noqa: E402
 
+from n2m_drake.cli import UserError, run_main  # noqa: E402
+
 SUCCESS_COLOR = "#4c9a2a"
 FAIL_COLORS = {
     "navigate": "#d62728",
@@ -111,6 +113,8 @@ def main(argv=None) -> int:
     parser.add_argument("run_dirs", nargs="+", type=Path)
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
+        if not (run_dir / "metrics.json").is_file():
+            raise UserError(f"{run_dir}: no metrics.json (not a run_sequence run directory)")
         metrics = json.loads((run_dir / "metrics.json").read_text())
         summary = metrics["summary"]
         label = "+".join(dict.fromkeys(s["predictor"] for s in summary["stages"]))
@@ -121,4 +125,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from n2m_drake.cli import UserError
 from n2m_drake.run_sequence import apply_predictor, summarize
 from n2m_drake.scenario import ScenarioError, load_scenario
 from n2m_drake.sequence import sankey
@@ -102,6 +103,8 @@ def test_sankey_counts_and_summary(tmp_path):
     assert sankey.main([str(run)]) == 0
     plot_sankey(trials, tmp_path / "titled.png", title="pick_drop, Stay")
     assert (run / "sankey.png").read_bytes() == (tmp_path / "titled.png").read_bytes()
+    with pytest.raises(UserError, match="no metrics.json"):
+        sankey.main([str(tmp_path / "empty")])
 
 
 def test_summary_reports_how_far_predictions_stood_from_the_reference():
