@@ -100,8 +100,9 @@ def _reference_summary(records: list[dict]) -> dict:
         return {"predicted": 0}
     dist = [r["reference_dist_m"] for r in predicted]
     yaw = [r["reference_yaw_deg"] for r in predicted]
-    near = [r for r in predicted if r["reference_dist_m"] <= 0.10 and r["reference_yaw_deg"] <= 10]
-    far = [r for r in predicted if r not in near]
+    is_near = [r["reference_dist_m"] <= 0.10 and r["reference_yaw_deg"] <= 10 for r in predicted]
+    near = [r for r, n in zip(predicted, is_near, strict=True) if n]
+    far = [r for r, n in zip(predicted, is_near, strict=True) if not n]
     return {
         "predicted": len(predicted),
         "reference_dist_m_median": float(np.median(dist)),
