@@ -74,7 +74,7 @@ def policy_table(root: Path) -> list[str]:
     (0.2 × 0.2 m, ±10° around the reference: `policies.evaluate --poses region:basin`)."""
     rows = []
     for path in sorted((root / "artifacts" / "policies").glob("*/*_eval_reference.json")):
-        cells = []
+        cells, commands = [], []
         for m in (_load(path), _load(path.with_name(path.name.replace("reference", "basin")))):
             if m is None:
                 cells.append("—")
@@ -84,15 +84,16 @@ def policy_table(root: Path) -> list[str]:
                 f"{m['successes']}/{m['num_trials']} ({m['success_rate']:.2f}, "
                 f"95% CI {lo:.2f}–{hi:.2f})"
             )
+            commands.append(f"`{m.get('command', '')}`")
         m = _load(path)
         rows.append(
-            f"| {m['task']} | {m['policy']} | {cells[0]} | {cells[1]} | `{m.get('command', '')}` |"
+            f"| {m['task']} | {m['policy']} | {cells[0]} | {cells[1]} | {'; '.join(commands)} |"
         )
     if not rows:
         return ["_No policy evaluations yet._"]
     return [
         "| task | policy | success at the reference pose | over the basin square "
-        "(0.2 × 0.2 m, ±10°) | command |",
+        "(0.2 × 0.2 m, ±10°) | commands |",
         "|---|---|---|---|---|",
         *rows,
     ]
