@@ -1,0 +1,308 @@
+"""The README's N2M and closed-loop tables, each from its JSON artifacts (see `report`):
+shipped checkpoints and their held-out evaluation, the pretraining ablation, the training-view
+comparison, the reposition trials and the full job's runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def load_json(path: Path):
+    """The JSON at `path`, or None when there is no such file."""
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _fmt(value, digits: int, unit: str = "") -> str:
+    return "—" if value is None else f"{value:.{digits}f}{unit}"
+
+
+def _training_cells(e: dict, train: dict) -> str:
+    """The task, its rollouts, the training time and the held-out NLL: the first columns."""
+    return (
+        f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
+        f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
+        f"{e['nll_mean']:.2f} | "
+    )
+
+
+def _real_row(e: dict, train: dict) -> str:
+    return _training_cells(e, train) + (
+        f"{e['n2m_dist_label_m_median']:.3f} m, {e['n2m_yaw_to_label_deg_median']:.1f}° "
+        f"({e['reference_dist_label_m_median']:.3f} m) | "
+        f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
+        f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+        f"{e['rendered_nll_mean']:.2f} | {e['rendered_n2m_dist_label_m_median']:.3f} m | "
+        f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° | "
+        f"{_fmt(e.get('capture_shift_prediction_m_median'), 3, ' m')} | "
+        f"{e['collision_free_fraction']:.2f} |"
+    )
+
+
+def _rendered_row(e: dict, train: dict) -> str:
+    return _training_cells(e, train) + (
+        f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
+        f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+        f"{e['n2m_dist_label_m_median']:.3f} m ({e['reference_dist_label_m_median']:.3f} m) | "
+        f"{e['collision_free_fraction']:.2f} |"
+    )
+
+
+def n2m_table(root: Path) -> list[str]:
+    """Shipped N2M checkpoints: training (``<task>.metrics.json``) and held-out evaluation
+    (``<task>.eval.json``, `n2m.evaluate`): from real head-camera captures where the
+    evaluation has them, else (older evaluations) from re-rendered views, labelled as such."""
+    real, rendered, commands = [], [], []
+    for path in sorted((root / "artifacts" / "checkpoints").glob("*.pt")):
+        train, ev = (
+            load_json(path.with_suffix(".metrics.json")),
+            load_json(path.with_suffix(".eval.json")),
+        )
+        if not train or not ev:
+            continue
+        e = ev["summary"]
+        if str(e.get("input", "")).startswith("real"):
+            real.append(_real_row(e, train))
+        else:
+            rendered.append(_rendered_row(e, train))
+        commands += [f"- {e['task']}: `{train.get('command', '')}`; `{e.get('command', '')}`"]
+    if not real and not rendered:
+        return ["_No N2M checkpoints yet._"]
+    lines = []
+    if real:
+        lines += [
+            "Held-out rollouts (validation split, never trained on), each in its own scene with",
+            "the robot at 10 seeded navigation poses: the **real head-camera capture** there goes",
+            "through the full inference pipeline (what runs in the sequence). Beside it, the same",
+            "poses' views re-rendered from the stitched cloud (the training input), their",
+            "prediction gap, and the capture-pose check (the same scene captured 0.3 m to either",
+            "side: how far the predicted pose moves). Distances are medians, in the task frame;",
+            "the own-label distance, next to the reference pose's, shows how precisely N2M places",
+            "the base.",
+            "",
+            "| task | rollouts train / held out | epochs (time) | NLL (real) | N2M pose → "
+            "own label (reference → label) | N2M pose → nearest success | NLL (re-rendered) | "
+            "re-rendered: N2M → own label | real vs re-rendered prediction | capture shift "
+            "0.3 m → prediction moves | collision-free |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+            *real,
+            "",
+        ]
+    if rendered:
+        lines += [
+            "Older evaluations, from **re-rendered views** of the stitched cloud only (the",
+            "training input, not what the robot sees; superseded once re-evaluated):",
+            "",
+            "| task | rollouts train / held out | epochs (time) | NLL (re-rendered) | N2M pose → "
+            "nearest success | N2M pose → its own label (reference pose → label) | "
+            "collision-free |",
+            "|---|---|---|---|---|---|---|",
+            *rendered,
+            "",
+        ]
+    return [*lines, *commands]
+
+
+def _pretraining_metrics(root: Path, encoder: str) -> dict | None:
+    """`n2m.pretrain`'s metrics for an encoder path: the run's shipped copy
+    ``artifacts/checkpoints/pretrained/<run name>/`` (run directories live in the ignored
+    ``outputs/``), else the run directory itself."""
+    run = (root / encoder).parent
+    shipped = root / "artifacts" / "checkpoints" / "pretrained" / run.name / "metrics.json"
+    return load_json(shipped) or load_json(run / "metrics.json")
+
+
+def pretraining_table(root: Path) -> list[str]:
+    """The pretrained-vs-scratch ablation (``artifacts/checkpoints/ablation/<task>_<variant>``,
+    same data, split, seed and epochs; only the encoder's initial weights differ)."""
+    rows, commands = [], []
+    for path in sorted((root / "artifacts" / "checkpoints" / "ablation").glob("*.pt")):
+        train = load_json(path.with_suffix(".metrics.json"))
+        config = load_json(path.with_suffix(".config.json"))
+        ev = load_json(path.with_suffix(".eval.json"))
+        if not train or not config or not ev:
+            continue
+        e, pretrained = ev["summary"], config.get("pretrained")
+        mae = _pretraining_metrics(root, pretrained) if pretrained else None
+        init = "random"
+        if pretrained:
+            init = f"Point-MAE `{pretrained}`"
+            if mae:
+                per_epoch = mae.get("items_per_epoch")
+                seen = f"{per_epoch} random of " if per_epoch else "draws from "
+                scenes = f" of {mae['outcome']} rollouts" if mae.get("outcome") else ""
+                init += (
+                    f" ({len(mae['history'])} epochs, {seen}{mae['items']} views{scenes}, "
+                    f"{mae['train_seconds'] / 60:.0f} min, Chamfer "
+                    f"{mae['history'][0]['chamfer']:.2f} → {mae['history'][-1]['chamfer']:.2f})"
+                )
+        rows.append(
+            f"| {e['task']} | `{e['data']}` | {init} | {train['epochs_done']} "
+            f"({train['train_seconds'] / 60:.1f} min) | {e['nll_mean']:.2f} | "
+            f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
+            f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
+            f"{e['n2m_dist_label_m_median']:.3f} m |"
+        )
+        commands += [f"- `{train.get('command', '')}`; `{e.get('command', '')}`"]
+    if not rows:
+        return ["_No pretraining ablation yet._"]
+    return [
+        "Held-out rollouts as above; the same data, split, seed and number of epochs for both.",
+        "",
+        "| task | rollouts | encoder initialisation | epochs (time) | held-out NLL | N2M pose → "
+        "nearest success | N2M pose → its own label |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        *commands,
+    ]
+
+
+def view_source_table(root: Path) -> list[str]:
+    """N2M trained on the paper's augmentation (S re-rendered) vs the simulator's head camera
+    at the same viewpoints: the shipped checkpoint and ``artifacts/checkpoints/views/<task>_
+    <source>.pt``, each with its real-capture evaluation and, where run, its closed-loop
+    trials (``artifacts/reposition/<task>.json`` for the shipped one,
+    ``artifacts/reposition/views/<task>_<source>.json`` for the others)."""
+    ckpt, repo = root / "artifacts" / "checkpoints", root / "artifacts" / "reposition"
+    candidates = [(p, repo / f"{p.stem}.json") for p in sorted(ckpt.glob("*.pt"))]
+    candidates += [(p, repo / "views" / f"{p.stem}.json") for p in sorted(ckpt.glob("views/*.pt"))]
+    rows, commands = [], []
+    for path, trials_path in candidates:
+        train, config, ev = (
+            load_json(path.with_suffix(x)) for x in (".metrics.json", ".config.json", ".eval.json")
+        )
+        if not (train and config and ev) or not ev["summary"].get("input", "").startswith("real"):
+            continue  # only checkpoints evaluated on real captures
+        e, trials = ev["summary"], load_json(trials_path)
+        closed = "—"
+        if trials:
+            n2m = trials["summary"]["n2m"]
+            oracle = trials["summary"].get("oracle") or _oracle(repo / f"{e['task']}.json")
+            ratio = ""
+            if oracle and oracle["successes"] and n2m["trials"]:  # rates: trial counts may differ
+                rate = (n2m["successes"] / n2m["trials"]) / (oracle["successes"] / oracle["trials"])
+                ratio = f" ({rate:.2f} × oracle)"
+            closed = f"{n2m['successes']}/{n2m['trials']}{ratio}"
+            commands.append(
+                f"- {path.relative_to(root)} closed loop: `{trials.get('command', '')}`"
+            )
+        shipped = "" if path.parent.name == "views" else " (shipped)"
+        augment = config["augment"]
+        crop = (
+            f"{_fmt(augment.get('crop_radius_m'), 1, ' m')}, "
+            f"above {_fmt(augment.get('crop_min_height_m'), 2, ' m')}"
+            if augment.get("crop_radius_m") or augment.get("crop_min_height_m")
+            else "off"
+        )
+        rows.append(
+            f"| {e['task']} | {augment.get('view_source', 'stitched')}{shipped} | {crop} | "
+            f"{train['epochs_done']} ({train['train_seconds'] / 60:.0f} min) | "
+            f"{e['nll_mean']:.2f} | {e['n2m_dist_label_m_median']:.3f} m, "
+            f"{e['n2m_yaw_to_label_deg_median']:.1f}° "
+            f"({e['reference_dist_label_m_median']:.3f} m) | "
+            f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° | "
+            f"{_fmt(e.get('capture_shift_prediction_m_median'), 3, ' m')} | {closed} |"
+        )
+        commands.append(
+            f"- {path.relative_to(root)}: `{train.get('command', '')}`; `{e.get('command', '')}`"
+        )
+    if not any("views" in line for line in commands):
+        return ["_No training-view comparison yet._"]
+    return [
+        "The same rollouts, split and encoder initialisation; the training views differ — S",
+        "re-rendered at the kept viewpoints (`stitched`, the paper's augmentation) or the",
+        "simulator's head camera captured there (`simulator`, `n2m.train --view_source",
+        "simulator`: what the robot would really see, the upper bound) — and so does the",
+        "workspace crop (`--crop_radius_m`, `--crop_min_height_m`); each run trained to its time",
+        "cap. Evaluated on real captures at navigation poses of held-out scenes; closed loop: the",
+        "policy from the predicted pose in unseen scenes (`experiments.reposition`; a run of N2M",
+        "alone is compared with the oracle's success rate in the task's full comparison). The",
+        "uncropped checkpoint was shipped before; its files moved to `views/` as they were.",
+        "",
+        "| task | training views | workspace crop | epochs (time) | NLL (real) | N2M → own label "
+        "(reference → label) | real vs re-rendered prediction | capture shift 0.3 m → moves | "
+        "closed loop |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        *commands,
+    ]
+
+
+def _oracle(path: Path) -> dict | None:
+    m = load_json(path)
+    return m["summary"].get("oracle") if m else None
+
+
+def reposition_table(root: Path) -> list[str]:
+    """Closed-loop trials (`experiments.reposition`): the policy from each predictor's pose."""
+    lines = []
+    for path in sorted((root / "artifacts" / "reposition").glob("*.json")):
+        m = load_json(path)  # views/: single-predictor runs, in the training-view table
+        lines += [f"**{m['task']}** ({m['policy']}) — `{m.get('command', '')}`", ""]
+        oracle = m["summary"].get("oracle")
+        modes = any("mode_counts" in r for r in m["summary"].values())
+        lines += [
+            "| predictor | successes | 95% CI | × oracle |"
+            + (" poses per mode |" if modes else ""),
+            "|---|---|---|---|" + ("---|" if modes else ""),
+        ]
+        for name, r in m["summary"].items():
+            lo, hi = r["ci95"]
+            ratio = (
+                f"{r['successes'] / oracle['successes']:.2f}"
+                if oracle and oracle["successes"]
+                else "—"
+            )
+            row = f"| {name} | {r['successes']}/{r['trials']} | {lo:.2f}–{hi:.2f} | {ratio} |"
+            if modes:
+                row += f" {r.get('mode_counts', '—')} |"
+            lines.append(row)
+        lines.append("")
+    return lines or ["_No reposition trials yet._"]
+
+
+def sequence_table(root: Path) -> list[str]:
+    """The full job (`run_sequence --copy_to artifacts/sequence/<task>/<name>`): per
+    predictor, stage successes over the trials, where the predicted pose stood from the
+    reference, the failures and the Sankey diagram of stage outcomes."""
+    lines = []
+    for task_dir in sorted(p for p in (root / "artifacts" / "sequence").glob("*") if p.is_dir()):
+        runs = [(d, load_json(d / "metrics.json")) for d in sorted(task_dir.iterdir())]
+        runs = [(d, m) for d, m in runs if m]
+        if not runs:
+            continue
+        stages = [s["stage"] for s in runs[0][1]["summary"]["stages"]]
+        lines += [
+            f"**{task_dir.name}**",
+            "",
+            "| predictor | trials | all stages | "
+            + " | ".join(f"{s}: succeeded / reached | {s}: pose → reference" for s in stages)
+            + " | failures |",
+            "|---|---|---|" + "---|---|" * len(stages) + "---|",
+        ]
+        for _, m in runs:
+            summary = m["summary"]
+            cells = [summary["stages"][0]["predictor"], str(summary["trials"]),
+                     f"{summary['successes']}/{summary['trials']}"]  # fmt: skip
+            reasons = []
+            for s in summary["stages"]:
+                cells.append(f"{s['successes']}/{s['reached']}")
+                cells.append(
+                    f"{s['reference_dist_m_median']:.2f} m, {s['reference_yaw_deg_median']:.0f}°"
+                    if s.get("predicted")
+                    else "—"
+                )
+                reasons += [f"{s['stage']}: {r} ×{n}" for r, n in s["reasons"].items()]
+            lines.append(f"| {' | '.join(cells)} | {'; '.join(reasons) or 'none'} |")
+        lines += ["", "Commands (trial i uses seed `seed + i`):", ""]
+        lines += [f"- `{m['summary'].get('command', '')}`" for _, m in runs]
+        lines += [""]
+        lines += [
+            f"![{task_dir.name} {d.name}]({(d / 'sankey.png').relative_to(root)})"
+            for d, _ in runs
+            if (d / "sankey.png").is_file()
+        ]
+        lines.append("")
+    return lines or ["_No sequence runs yet._"]
