@@ -239,7 +239,7 @@ def reposition_table(root: Path) -> list[str]:
     """Closed-loop trials (`experiments.reposition`): the policy from each predictor's pose."""
     lines = []
     for path in sorted((root / "artifacts" / "reposition").glob("*.json")):
-        m = load_json(path)  # views/: single-predictor runs, in the training-view table
+        m = load_json(path)  # views/ holds the training-view comparison's runs
         lines += [f"**{m['task']}** ({m['policy']}) — `{m.get('command', '')}`", ""]
         oracle = m["summary"].get("oracle")
         modes = any("mode_counts" in r for r in m["summary"].values())
