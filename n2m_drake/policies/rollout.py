@@ -131,11 +131,13 @@ def connect_policy_controller(builder, station_system, controller, camera_name: 
         builder.Connect(controller.GetOutputPort(port), station_system.GetInputPort(port))
 
 
-def place_robot(task: Task, station, context, X_WB, seed: int) -> None:
+def place_robot(task: Task, station, context, X_WB, seed: int | None) -> None:
     """Stands the base at `X_WB` and resets the task's state as trial `seed` does (drawer and
-    door openings, the box in the hand for drop: drawn from the same seeded stream)."""
+    door openings, the box in the hand for drop: drawn from the same seeded stream); with
+    ``seed=None`` only the base moves."""
     station.set_base_pose(context, X_WB)
-    task.reset(station, context, np.random.default_rng([seed, RESET_STREAM]))
+    if seed is not None:
+        task.reset(station, context, np.random.default_rng([seed, RESET_STREAM]))
 
 
 def task_area_poses(
@@ -161,10 +163,7 @@ def task_area_poses(
     def free(poses: np.ndarray) -> np.ndarray:
         keep = in_view(poses)
         for i in np.flatnonzero(keep):
-            if seed is None:
-                station.set_base_pose(scratch, poses[i])
-            else:
-                place_robot(task, station, scratch, poses[i], seed)
+            place_robot(task, station, scratch, poses[i], seed)
             keep[i] = start_in_collision(station, scratch) is None
         return keep
 

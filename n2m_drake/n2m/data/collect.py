@@ -88,10 +88,7 @@ def capture_scene(
         scratch = context.Clone()
         clouds = []
         for X_WB in poses_W:
-            if seed is None:
-                station.set_base_pose(scratch, X_WB)
-            else:
-                place_robot(task, station, scratch, X_WB, seed)
+            place_robot(task, station, scratch, X_WB, seed)
             clouds.append(station.capture_stitched_cloud(scratch))
         cloud = stitch(clouds, voxel_size_m=station.scenario.perception.stitch_voxel_m)
     sensor_context = station.camera.GetMyContextFromRoot(context)

@@ -16,6 +16,7 @@ loader workers share them through the page cache instead of each holding a copy.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -64,25 +65,12 @@ class SimulatorViews:
         return PointCloudXYZRGB(rows[:, :3].copy(), rows[:, 3:].astype(np.uint8))
 
     @classmethod
-    def load_or_capture(
-        cls,
-        cache_dir: Path,
-        rollout_file: Path,
-        task_name: str,
-        seed: int,
-        poses_WB: np.ndarray,
-        voxel_m: float | None,
-    ) -> SimulatorViews:
-        """Reads the cache entry for (rollout file, poses, voxel size), else captures and
-        writes it atomically (a bad entry is recaptured)."""
-        job = ViewJob(Path(cache_dir), Path(rollout_file), task_name, int(seed), poses_WB, voxel_m)
-        return _load_or_capture(job)
-
-    @classmethod
     def load_or_capture_all(cls, jobs: list[ViewJob], workers: int = 1) -> list[SimulatorViews]:
-        """`load_or_capture` for every job; the missing entries are captured by `workers`
-        processes (`pool.run_pool`: Ctrl-C keeps every finished entry), so a first run over
-        100 rollouts × ~135 viewpoints (~70 ms a capture) takes minutes, not a quarter hour."""
+        """Each job's views: read from its cache entry (keyed by the rollout file, the poses and
+        the voxel size), else captured and written atomically (a bad entry is recaptured). The
+        missing entries are captured by `workers` processes (`pool.run_pool`: Ctrl-C keeps
+        every finished entry), so a first run over 100 rollouts × ~135 viewpoints (~70 ms a
+        capture) takes minutes, not a quarter hour."""
         missing = [job for job in jobs if _load(job) is None]
         if missing and workers > 1:
             queue = iter(missing)
@@ -103,7 +91,9 @@ class ViewJob:
     poses_WB: np.ndarray
     voxel_m: float | None
 
+    @functools.cached_property
     def paths(self) -> tuple[Path, Path]:
+        """(points, offsets) files; the key hashes the rollout file once per job."""
         poses_WB = np.asarray(self.poses_WB, dtype=np.float64)
         digest = hashlib.sha1(self.rollout_file.read_bytes())
         digest.update(poses_WB.tobytes())
@@ -113,7 +103,7 @@ class ViewJob:
 
 
 def _load(job: ViewJob) -> SimulatorViews | None:
-    points_path, offsets_path = job.paths()
+    points_path, offsets_path = job.paths
     try:
         offsets = np.load(offsets_path)
         points = np.load(points_path, mmap_mode="r")
@@ -136,7 +126,7 @@ def _capture(job: ViewJob) -> SimulatorViews:
     points = np.concatenate(rows) if rows else np.zeros((0, 6), np.float32)  # none kept
     job.cache_dir.mkdir(parents=True, exist_ok=True)
     # The points first: an offsets file is only ever beside its complete points.
-    for path, array in zip(job.paths(), (points, offsets), strict=True):
+    for path, array in zip(job.paths, (points, offsets), strict=True):
         buffer = io.BytesIO()
         np.save(buffer, array)
         write_atomic(path, buffer.getvalue())
