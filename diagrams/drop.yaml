@@ -23,4 +23,6 @@ directives:
     default_free_body_pose:
       chip_box_link: {translation: [-1.0, 1.5, 0.0505]}
 randomization:
-- {model: trash_bin, x_m: [-0.15, 0.15], y_m: [-0.3, 0.3], yaw_deg: [-30, 30]}
+# Bin x in [0.65, 2.0] m, y in [-1.8, 0.3] m: contains diagrams/pick_drop.yaml's bin placements
+# ([1.0, 2.0] x [-1.8, -1.2], yaw 180 ± 30°), so the drop policy and N2M train on those layouts.
+- {model: trash_bin, x_m: [-0.15, 1.2], y_m: [-1.8, 0.3], yaw_deg: [-30, 30]}

@@ -7,9 +7,25 @@ closing axis, the TCP ``GRASP_ABOVE_CENTER_M`` above its centre, as the pick
 expert grasps it — and the gripper is commanded closed from the start
 (``gripper_start_width_m: 0``), so friction alone holds it, as after a pick.
 
-The reference pose stands ``REFERENCE_STANDOFF_M`` in front of the bin (along
-the bin's +x), facing it. The expert carries the box over the opening, opens
-the gripper and pulls the hand up.
+Reference pose (where the demonstrations start, the Oracle's pose): *beside* the bin, not in
+front of it. The base heads the way the bin's front (+x of its opening frame) faces, turned
+back toward it, and stands off to the bin's right so that the opening's centre lies at
+``REFERENCE_P_BN`` = (0.50, +0.32) m in the base frame: ahead and 33° to the left, the side
+of the mast camera the policies see through (the bin fills the image's lower left), the hand
+reaching over the bin without the arm crossing the base. Why there: an operator who has just
+picked an object from a table keeps it on the arm's side and drives up alongside the bin, so
+the hand does not sweep the box across the base's front; a person asked where to park picks
+"0.5 m in front, facing it" (the Heuristic), which puts the bin straight ahead: 33° of
+heading and ≥ 0.1 m from this pose, outside the ±10° basin the demonstrations teach.
+Demonstrations start within ±8 cm in depth, ±12 cm laterally and ±10° of it
+(`DropTask.demo_spread`, the pick task's spread): the bin is 0.59 m from the arm's base, so
+the hand reaches it from every start, and the base's front corner stays ≥ 8 cm clear of the
+bin over the whole spread (checked in ``tests/tasks/test_tasks_drop.py``).
+
+The bin is randomized (``diagrams/drop.yaml``) over a region that contains the bin placements
+of ``diagrams/pick_drop.yaml``, so the drop policy and the drop N2M model are trained on the
+layouts the full sequence uses. The expert carries the box over the opening, opens the
+gripper and pulls the hand up.
 """
 
 from __future__ import annotations
@@ -32,7 +48,9 @@ BOX_HALF_THICKNESS_M = 0.025
 START_FINGER_M = BOX_HALF_THICKNESS_M + 0.0002
 # Inner half-width of the bin (outer 0.36 m, 1.5 cm walls).
 BIN_INNER_HALF_M = 0.165
-REFERENCE_STANDOFF_M = 0.55
+# Reference: the opening's centre at this position in the base frame (x ahead, y left), the
+# base heading along the bin's inward normal (see the module docstring).
+REFERENCE_P_BN = (0.50, 0.32)
 # Release with the box bottom this far above the rim.
 RELEASE_ABOVE_RIM_M = 0.08
 RETREAT_UP_M = 0.15
@@ -96,6 +114,7 @@ class DropMonitor(TaskMonitor):
 class DropTask(Task):
     name = "drop"
     timeout_s = 8.0
+    demo_spread = (0.08, 0.12, 10.0)
 
     def _opening_pose(self, station, context) -> RigidTransform:
         plant = station.plant
@@ -109,9 +128,10 @@ class DropTask(Task):
     def reference_poses(self, station, context) -> np.ndarray:
         X_WN = self._opening_pose(station, context)
         n = X_WN.rotation().col(0)[:2]
-        n = n / np.linalg.norm(n)
-        p = X_WN.translation()[:2] + REFERENCE_STANDOFF_M * n
-        return np.array([[p[0], p[1], float(np.arctan2(-n[1], -n[0]))]])
+        theta = float(np.arctan2(-n[1], -n[0]))
+        c, s = np.cos(theta), np.sin(theta)
+        p = X_WN.translation()[:2] - np.array([[c, -s], [s, c]]) @ np.asarray(REFERENCE_P_BN)
+        return np.array([[p[0], p[1], theta]])
 
     def reset(self, station, context, rng: np.random.Generator) -> None:
         plant = station.plant

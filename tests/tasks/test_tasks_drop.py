@@ -1,15 +1,25 @@
 """Drop: the box starts held, success predicate on hand-set states, expert rollouts."""
 
+import itertools
+
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.analysis import Simulator
 
-from n2m_drake.policies.rollout import RESET_STREAM, StartPose, build_rollout, rollout
+from n2m_drake.policies.rollout import (
+    RESET_STREAM,
+    StartPose,
+    build_rollout,
+    place_robot,
+    rollout,
+    start_in_collision,
+)
 from n2m_drake.tasks import make_task
-from n2m_drake.tasks.drop import OPENING_FRAME, TCP_FRAME
+from n2m_drake.tasks.drop import OPENING_FRAME, REFERENCE_P_BN, TCP_FRAME
 from n2m_drake.tasks.pick import BOX_BODY
+from n2m_drake.tasks.regions import offset_pose
 
 
 class _Wait:
@@ -112,13 +122,28 @@ def test_box_above_the_bin_is_not_done(drop_setup):
     assert not monitor.task_status(context).done
 
 
-def test_reference_pose_faces_the_bin(drop_setup):
+def test_reference_pose_stands_beside_the_bin_not_in_front(drop_setup):
     task, station, diagram = drop_setup
     context = diagram.CreateDefaultContext()
-    (pose,) = task.reference_poses(station, context)
-    d = task.target_position(station, context)[:2] - pose[:2]
-    assert np.linalg.norm(d) == pytest.approx(0.55, abs=1e-9)
-    assert np.arctan2(d[1], d[0]) == pytest.approx(pose[2], abs=1e-9)
+    (X_WRef,) = task.reference_poses(station, context)
+    c, s = np.cos(X_WRef[2]), np.sin(X_WRef[2])
+    p_BN = np.array([[c, s], [-s, c]]) @ (task.target_position(station, context)[:2] - X_WRef[:2])
+    np.testing.assert_allclose(p_BN, REFERENCE_P_BN, atol=1e-9)
+    # The bin is well off the heading: "stand in front, facing it" is not this pose.
+    assert np.degrees(np.arctan2(p_BN[1], p_BN[0])) > 25.0
+
+
+def test_every_demo_start_is_clear_of_the_bin(drop_setup):
+    """The corners of the demo spread (depth, lateral, yaw) are free in the simulator's
+    geometry, in a scene with the bin turned and moved (seed 4)."""
+    task, station, diagram = drop_setup
+    context = diagram.CreateDefaultContext()
+    (X_WRef,) = task.reference_poses(station, context)
+    depth, lateral, yaw_deg = task.demo_spread
+    for dx, dy, dyaw in itertools.product((-depth, depth), (-lateral, lateral), (-1, 1)):
+        pose = offset_pose(X_WRef, dx, dy, np.radians(dyaw * yaw_deg))
+        place_robot(task, station, context, pose, seed=4)
+        assert start_in_collision(station, context) is None, (dx, dy, dyaw)
 
 
 @pytest.mark.parametrize("seed", [3, 8])
