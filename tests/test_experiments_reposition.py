@@ -77,3 +77,25 @@ def test_a_retrained_policy_at_the_same_path_does_not_resume(tmp_path, monkeypat
     shutil.copyfile("artifacts/policies/drop/cnn.pt", policy)  # another network, same path
     with pytest.raises(UserError, match="same parameters"):
         reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=1, output=out)
+
+
+def test_a_trial_that_fails_every_attempt_is_a_recorded_failure(tmp_path, monkeypatch):
+    def flaky(trial):
+        if trial.index == 1:
+            raise RuntimeError("simulation diverged")
+        return _row(trial.index, oracle=(True, 0))
+
+    monkeypatch.setattr(reposition, "run_reposition_trial", flaky)
+    out = tmp_path / "r.json"
+    result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=1, output=out)
+    row = result["trials"][1]
+    assert row["oracle"] == {"success": False, "reason": "trial_error", "pose": None}
+    assert "simulation diverged" in row["error"] and row["attempts"] == 2
+    summary = result["summary"]["oracle"]
+    assert (summary["successes"], summary["trials"], summary["trial_errors"]) == (2, 3, 1)
+
+
+def test_mobipi_without_demonstrations_is_a_clear_error(tmp_path):
+    with pytest.raises(UserError, match="--mobipi_demos"):
+        reposition.run("pick", ["mobipi"], 1, 5, "expert", workers=1,
+                       mobipi_demos=str(tmp_path / "none"))  # fmt: skip

@@ -15,12 +15,18 @@ the same scene. The base is placed at the predicted pose directly: planning is t
 part. A trial whose predictor finds no collision-free pose is a recorded failure
 (``no_pose``), not an error.
 
-Trials run in ``--workers`` processes; the output JSON is rewritten atomically after every
-trial, and a rerun of the same command resumes, redoing nothing finished (other parameters
-in an existing output are an error). ``n2m`` uses ``--checkpoint`` (default
-``artifacts/checkpoints/<task>.pt``); ``--policy`` defaults to the task's shipped CNN. The
-summary gives successes with 95 % intervals per predictor and, for several reference poses,
-which mode each predicted pose went to.
+Trials run in ``--workers`` local processes, or on a Ray cluster with ``--backend ray``
+(``--ray_address``; without it a local Ray): the same seeds give the same rows on both
+(`n2m_drake.backends`). A trial that raises or whose worker dies is retried once, then
+recorded as failed (``error``; every predictor ``trial_error``). The output JSON is rewritten
+atomically after every trial, and a rerun of the same command resumes, redoing nothing
+finished (other parameters in an existing output are an error). ``n2m`` uses
+``--checkpoint`` (default ``artifacts/checkpoints/<task>.pt``); ``mobipi`` scores renders of
+the trial's scene against the first frames of ``--mobipi_demos`` (default
+``outputs/demos/<task>_wide``, the policy's demonstrations) with the policy's encoder;
+``--policy`` defaults to the task's shipped CNN. The summary gives successes with 95 %
+intervals per predictor and, for several reference poses, which mode each predicted pose
+went to.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from n2m_drake.backends import BACKENDS, Backend, TaskFailed, run_tasks
 from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.paths import repo_path
 from n2m_drake.policies.rollout import (
@@ -51,25 +58,41 @@ from n2m_drake.policies.trials import (
     wilson_interval,
     worker_init,
 )
-from n2m_drake.pool import run_pool
 from n2m_drake.predictors import make_predictor
 from n2m_drake.predictors.base import Observation
-from n2m_drake.predictors.config import N2M, Heuristic, Oracle, Reachability, Stay
+from n2m_drake.predictors.config import N2M, Heuristic, MobiPi, Oracle, Reachability, Stay
+from n2m_drake.predictors.mobipi import (
+    MobiPiPredictor,
+    load_reference_images,
+    make_feature_extractor,
+    make_station_renderer,
+)
 from n2m_drake.runs import write_json
 from n2m_drake.tasks import make_task, task_names
 
-PREDICTORS = ("n2m", "stay", "oracle", "heuristic", "reachability")
+PREDICTORS = ("n2m", "stay", "oracle", "heuristic", "reachability", "mobipi")
 NAV_STREAM = 7
 DEFAULT_SEED = 1000
 
 
-def predictor_configs(task_name: str, checkpoint: str | None = None) -> dict:
+def predictor_configs(
+    task_name: str,
+    checkpoint: str | None = None,
+    policy: PolicySpec | None = None,
+    mobipi_demos: str | None = None,
+) -> dict:
+    """Each predictor's config for `task_name`: N2M with `checkpoint`, Mobi-π scoring with the
+    learned `policy`'s encoder (patch statistics for the expert) against `mobipi_demos`."""
+    encoder = policy.checkpoint if policy is not None and policy.kind == "learned" else ""
     return {
         "n2m": N2M(checkpoint=checkpoint or f"artifacts/checkpoints/{task_name}.pt"),
         "stay": Stay(),
         "oracle": Oracle(),
         "heuristic": Heuristic(),
         "reachability": Reachability(),
+        "mobipi": MobiPi(
+            demos=mobipi_demos or f"outputs/demos/{task_name}_wide", checkpoint=encoder or ""
+        ),
     }
 
 
@@ -81,16 +104,31 @@ class RepositionTrial:
     predictors: tuple[str, ...]
     policy: PolicySpec
     checkpoint: str | None = None
+    mobipi_demos: str | None = None
 
 
 _CACHE: dict = {}
 
 
-def _predictor(task_name: str, name: str, checkpoint: str | None):
-    key = (task_name, name, checkpoint)
+def _predictor(trial: RepositionTrial, name: str, station=None, context=None):
+    """The trial's predictor `name`, built once per process; Mobi-π is built per trial (it
+    renders the trial's scene), its reference features once."""
+    configs = predictor_configs(trial.task, trial.checkpoint, trial.policy, trial.mobipi_demos)
+    config = configs[name]
+    if name == "mobipi":
+        key = ("mobipi-features", config.demos, config.checkpoint)
+        if key not in _CACHE:
+            images = load_reference_images(config.demos, config.num_references)
+            _CACHE[key] = make_feature_extractor(config)(images)
+        return MobiPiPredictor(
+            config,
+            task=trial.task,
+            renderer=make_station_renderer(station, context),
+            reference_features=_CACHE[key],
+        )
+    key = (trial.task, name, trial.checkpoint)
     if key not in _CACHE:
-        config = predictor_configs(task_name, checkpoint)[name]
-        _CACHE[key] = make_predictor(config, task=task_name)
+        _CACHE[key] = make_predictor(config, task=trial.task)
     return _CACHE[key]
 
 
@@ -117,7 +155,7 @@ def run_reposition_trial(trial: RepositionTrial) -> dict:
     )
     row = {"trial": trial.index, "seed": trial.seed, "navigation_pose": nav.tolist()}
     for name in trial.predictors:
-        prediction = _predictor(trial.task, name, trial.checkpoint).predict(observation)
+        prediction = _predictor(trial, name, station, context).predict(observation)
         if prediction.X_WB is None:
             row[name] = {"success": False, "reason": "no_pose", "pose": None}
             continue
@@ -134,9 +172,20 @@ def run_reposition_trial(trial: RepositionTrial) -> dict:
     return row
 
 
+def failed_row(trial: RepositionTrial, failure: TaskFailed) -> dict:
+    """The row of a trial that failed on every attempt: a failure for every predictor."""
+    outcome = {"success": False, "reason": "trial_error", "pose": None}
+    row = {"trial": trial.index, "seed": trial.seed, "navigation_pose": None}
+    return (
+        row
+        | {"error": failure.error, "attempts": failure.attempts}
+        | {name: dict(outcome) for name in trial.predictors}
+    )
+
+
 def summarize(rows: list[dict], predictors, num_modes: int = 1) -> dict:
-    """Per predictor: successes, trials, 95 % interval, no-pose count and (K ≥ 2) the modes
-    its poses went to."""
+    """Per predictor: successes, trials, 95 % interval, no-pose and trial-error counts and
+    (K ≥ 2) the modes its poses went to."""
     summary = {}
     for name in predictors:
         results = [r[name] for r in rows if name in r]
@@ -148,6 +197,7 @@ def summarize(rows: list[dict], predictors, num_modes: int = 1) -> dict:
             "success_rate": s / len(results) if results else 0.0,
             "ci95": [lo, hi],
             "no_pose": sum(r.get("reason") == "no_pose" for r in results),
+            "trial_errors": sum(r.get("reason") == "trial_error" for r in results),
         }
         if num_modes > 1:
             modes = [r["mode"] for r in results if r.get("mode") is not None]
@@ -171,12 +221,23 @@ def run(
     workers: int = 1,
     output: Path | None = None,
     command: str = "",
+    backend: str = "local",
+    ray_address: str | None = None,
+    mobipi_demos: str | None = None,
 ) -> dict:
     """Runs (or resumes, from `output`) the trials; returns the result dict."""
     spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(repo_path(policy)))
     check_policy(spec)
+    probe = RepositionTrial(0, task_name, 0, tuple(predictors), spec, checkpoint, mobipi_demos)
     if "n2m" in predictors:
-        _predictor(task_name, "n2m", checkpoint)  # a bad checkpoint fails here, not in a worker
+        _predictor(probe, "n2m")  # a bad checkpoint fails here, not in a worker
+    if "mobipi" in predictors:
+        demos = predictor_configs(task_name, checkpoint, spec, mobipi_demos)["mobipi"].demos
+        if not (repo_path(demos) / "manifest.json").is_file():
+            raise UserError(
+                f"--mobipi_demos: no demonstrations in {demos} (Mobi-π scores views against "
+                "the policy's training observations; collect them with policies.collect_demos)"
+            )
     params = {
         "task": task_name,
         "policy": policy,
@@ -190,6 +251,8 @@ def run(
         params["checkpoint_sha256"] = _digest(repo_path(params["checkpoint"]))
     if spec.kind == "learned":
         params["policy_sha256"] = _digest(repo_path(policy))
+    if "mobipi" in predictors:
+        params["mobipi_demos"] = demos
     rows: dict[int, dict] = {}
     if output is not None and output.is_file() and output.stat().st_size > 0:
         previous = json.loads(output.read_text())
@@ -213,23 +276,29 @@ def run(
             "wall_time_s": time.perf_counter() - t0,
         }
 
-    todo = iter([i for i in range(trials) if i not in rows])
-
-    def next_trial(in_flight: int) -> RepositionTrial | None:
-        i = next(todo, None)
-        if i is None:
-            return None
-        return RepositionTrial(
-            i, task_name, seed * 1_000_000 + i, tuple(predictors), spec, checkpoint
+    todo = (
+        RepositionTrial(
+            i, task_name, seed * 1_000_000 + i, tuple(predictors), spec, checkpoint, mobipi_demos
         )
+        for i in range(trials)
+        if i not in rows
+    )
 
-    def on_row(trial: RepositionTrial, row: dict) -> None:
+    def on_row(trial: RepositionTrial, row: dict | TaskFailed) -> None:
+        if isinstance(row, TaskFailed):
+            row = failed_row(trial, row)
         rows[trial.index] = row
         if output is not None:
             write_json(output, result())
         print(json.dumps({k: row[k]["success"] for k in predictors} | {"trial": trial.index}))
 
-    run_pool(run_reposition_trial, next_trial, on_row, workers=workers, initializer=worker_init)
+    run_tasks(
+        run_reposition_trial,
+        todo,
+        on_row,
+        Backend(backend, workers=workers, address=ray_address),
+        initializer=worker_init,
+    )
     return result()
 
 
@@ -253,7 +322,12 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--checkpoint", help="N2M checkpoint (default artifacts/checkpoints/<task>.pt)"
     )
-    parser.add_argument("--workers", type=positive_int, default=2)
+    parser.add_argument(
+        "--mobipi_demos", help="Mobi-π's reference observations (default outputs/demos/<task>_wide)"
+    )
+    parser.add_argument("--workers", type=positive_int, default=2, help="processes / in flight")
+    parser.add_argument("--backend", choices=BACKENDS, default="local")
+    parser.add_argument("--ray_address", help="Ray cluster (default: start a local Ray)")
     parser.add_argument("--output", type=Path, required=True)
     args = parser.parse_args(argv)
     check_output_file(args.output)
@@ -268,6 +342,9 @@ def main(argv=None) -> int:
         checkpoint=args.checkpoint,
         workers=args.workers,
         output=args.output,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        mobipi_demos=args.mobipi_demos,
         command="python -m n2m_drake.experiments.reposition " + " ".join(map(str, given)),
     )
     write_json(args.output, result)

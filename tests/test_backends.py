@@ -1,0 +1,88 @@
+"""Execution backends: local processes and Ray give the same results; a trial whose worker
+dies or that raises is retried once, then recorded as failed."""
+
+import os
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+
+from n2m_drake.backends import Backend, TaskFailed, run_tasks
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _die_once(task: tuple[str, int]) -> int:
+    """Kills its own worker process the first time it sees this task (a marker file)."""
+    marker, x = task
+    path = Path(f"{marker}.{x}")
+    if x == 2 and not path.exists():
+        path.touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return x + 100
+
+
+def _always_raises(x: int) -> int:
+    if x == 1:
+        raise RuntimeError("simulation diverged")
+    return x
+
+
+def _collect(fn, tasks, backend) -> dict:
+    out = {}
+    run_tasks(fn, tasks, lambda t, r: out.__setitem__(t, r), backend)
+    return out
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray")
+    # This module is not installed: Ray's workers get its functions by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.parametrize("kind", ["local", "ray"])
+def test_every_task_is_run_once(kind, request):
+    if kind == "ray":
+        request.getfixturevalue("ray_session")
+    assert _collect(_square, range(6), Backend(kind, workers=2)) == {i: i * i for i in range(6)}
+
+
+@pytest.mark.parametrize("kind", ["local", "ray"])
+def test_a_killed_worker_is_retried_and_its_result_kept(kind, request, tmp_path):
+    if kind == "ray":
+        request.getfixturevalue("ray_session")
+    marker = str(tmp_path / kind)
+    tasks = [(marker, x) for x in range(4)]
+    out = _collect(_die_once, tasks, Backend(kind, workers=2, retries=1))
+    assert out == {(marker, x): x + 100 for x in range(4)}
+    assert Path(f"{marker}.2").exists()  # it did die once
+
+
+@pytest.mark.parametrize("kind", ["local", "ray"])
+def test_a_task_failing_every_attempt_is_reported_not_raised(kind, request):
+    if kind == "ray":
+        request.getfixturevalue("ray_session")
+    out = _collect(_always_raises, range(3), Backend(kind, workers=2, retries=1))
+    assert out[0] == 0 and out[2] == 2
+    assert isinstance(out[1], TaskFailed)
+    assert out[1].attempts == 2
+    assert "simulation diverged" in out[1].error
+
+
+def test_a_killed_worker_without_retries_is_reported(tmp_path):
+    marker = str(tmp_path / "once")
+    out = _collect(_die_once, [(marker, x) for x in range(3)], Backend(workers=2, retries=0))
+    failed = out[(marker, 2)]
+    assert isinstance(failed, TaskFailed) and "worker died" in failed.error
+
+
+def test_bad_backend_is_a_clear_error():
+    with pytest.raises(ValueError, match="choose one of local, ray"):
+        Backend("slurm")
