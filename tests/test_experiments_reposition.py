@@ -99,3 +99,18 @@ def test_mobipi_without_demonstrations_is_a_clear_error(tmp_path):
     with pytest.raises(UserError, match="--mobipi_demos"):
         reposition.run("pick", ["mobipi"], 1, 5, "expert", workers=1,
                        mobipi_demos=str(tmp_path / "none"))  # fmt: skip
+
+
+def test_ray_and_local_backends_give_the_same_rows(tmp_path):
+    pytest.importorskip("ray")
+
+    def rows(backend):
+        result = reposition.run("drop", ["stay"], 4, 5, "expert", workers=2, backend=backend,
+                                output=tmp_path / f"{backend}.json")  # fmt: skip
+        for row in result["trials"]:
+            row["stay"].pop("predict_s")  # wall time, not a result
+        return result["trials"]
+
+    local = rows("local")
+    assert len(local) == 4
+    assert rows("ray") == local

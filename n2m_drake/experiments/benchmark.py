@@ -1,0 +1,258 @@
+"""The paper's benchmark (its Table 1, Q4): every predictor with every policy, over seeds.
+
+    python -m n2m_drake.experiments.benchmark --task close_drawer --policies cnn transformer \\
+        --predictors oracle reachability mobipi n2m heuristic stay --seeds 6 --trials 50 \\
+        --output_dir artifacts/benchmark/close_drawer
+
+Seed k (k = 0 … ``--seeds`` − 1) is one `experiments.reposition` run of ``--trials`` trials
+with base seed ``1000 + k``: its own scenes, none used in training (collections use base seeds
+below 1000). Run (policy, k) lands in ``<output_dir>/runs/<policy>_seed<k>.json`` and resumes
+trial by trial, so an interrupted benchmark reruns with the same command and redoes nothing
+finished. A policy is a name (``cnn`` → ``artifacts/policies/<task>/cnn.pt``) or a checkpoint
+path; ``--backend ray`` runs the trials on a Ray cluster (`n2m_drake.backends`).
+
+The aggregation (`aggregate`), per policy and predictor: the success rate's mean ± sample
+standard deviation over the seeds, and the prediction time's mean ± standard deviation over
+every trial — the paper's S_DP / S_BC and T_inference columns. Beside them, what each method
+cost to build, from the artifacts: N2M's rollout collection and training minutes (its
+checkpoint's metrics and rollout manifest), each policy's training minutes. The paper's
+T_human (an operator's time to find a pose by hand) has no counterpart here: the Heuristic is
+the rule a person would apply. Writes ``results.json`` (atomic), ``table.md`` and
+``success.png``; ``--quick`` runs 2 seeds × 2 trials (CI).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from n2m_drake.backends import BACKENDS
+from n2m_drake.cli import UserError, positive_int, run_main
+from n2m_drake.experiments import reposition
+from n2m_drake.paths import repo_path
+from n2m_drake.runs import write_json
+from n2m_drake.tasks import task_names
+
+QUICK_SEEDS, QUICK_TRIALS = 2, 2
+
+
+def policy_path(task: str, policy: str) -> str:
+    """A policy name's shipped checkpoint (``cnn`` → artifacts/policies/<task>/cnn.pt), or the
+    path itself; ``expert`` stays the scripted expert."""
+    if policy == "expert" or policy.endswith(".pt"):
+        return policy
+    return f"artifacts/policies/{task}/{policy}.pt"
+
+
+def policy_label(policy: str) -> str:
+    return Path(policy).stem if policy.endswith(".pt") else policy
+
+
+def _mean_std(values) -> tuple[float | None, float | None]:
+    values = [float(v) for v in values]
+    if not values:
+        return None, None
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return float(np.mean(values)), std
+
+
+def aggregate(runs: dict[str, list[dict]], predictors) -> dict:
+    """``runs[policy]``: the reposition results, one per seed → per policy, per predictor: the
+    per-seed success rates, their mean ± std, trials in all, and the prediction time
+    (seconds) mean ± std over every trial that predicted."""
+    out = {}
+    for policy, results in runs.items():
+        out[policy] = {}
+        for name in predictors:
+            rates = [r["summary"][name]["success_rate"] for r in results]
+            times = [
+                t[name]["predict_s"]
+                for r in results
+                for t in r["trials"]
+                if t[name].get("predict_s") is not None
+            ]
+            mean, std = _mean_std(rates)
+            t_mean, t_std = _mean_std(times)
+            out[policy][name] = {
+                "success_rate_per_seed": rates,
+                "success_mean": mean,
+                "success_std": std,
+                "seeds": len(results),
+                "trials": sum(r["summary"][name]["trials"] for r in results),
+                "trial_errors": sum(r["summary"][name].get("trial_errors", 0) for r in results),
+                "predict_s_mean": t_mean,
+                "predict_s_std": t_std,
+            }
+    return out
+
+
+def costs(task: str, policies: list[str], checkpoint: str | None) -> dict:
+    """Minutes each method cost to build, from the artifacts (None where not recorded)."""
+    ckpt = repo_path(checkpoint or f"artifacts/checkpoints/{task}.pt")
+    metrics = _load(ckpt.with_suffix(".metrics.json")) or {}
+    config = _load(ckpt.with_suffix(".config.json")) or {}
+    manifest = _load(repo_path(config["data"]) / "manifest.json") if config.get("data") else None
+    collect_s = (manifest or {}).get("stats", {}).get("wall_time_s")
+    out = {
+        "n2m_collection_min": None if collect_s is None else collect_s / 60,
+        "n2m_rollouts": (manifest or {}).get("stats", {}).get("successes"),
+        "n2m_training_min": (metrics["train_seconds"] / 60 if "train_seconds" in metrics else None),
+        "policy_training_min": {},
+    }
+    for policy in policies:
+        path = policy_path(task, policy)
+        train = _load(repo_path(path).with_name(f"{Path(path).stem}_train_metrics.json"))
+        epochs = (train or {}).get("epochs") or []
+        seconds = [e["epoch_time_s"] for e in epochs if "epoch_time_s" in e]
+        out["policy_training_min"][policy_label(policy)] = sum(seconds) / 60 if seconds else None
+    return out
+
+
+def _load(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _pm(mean, std, scale: float = 1.0, digits: int = 2) -> str:
+    if mean is None:
+        return "—"
+    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
+
+
+def table(result: dict) -> list[str]:
+    """The Markdown table: predictors as rows, each policy's success and the prediction time."""
+    agg, policies = result["aggregate"], list(result["aggregate"])
+    head = ["predictor"] + [f"success, {p} (mean ± std)" for p in policies] + ["T_inference (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in result["predictors"]:
+        cells = [_pm(agg[p][name]["success_mean"], agg[p][name]["success_std"]) for p in policies]
+        t = agg[policies[0]][name]
+        lines.append(
+            f"| {name} | "
+            + " | ".join(cells)
+            + f" | {_pm(t['predict_s_mean'], t['predict_s_std'], digits=3)} |"
+        )
+    c = result["costs"]
+    minutes = ", ".join(
+        f"{p} {v:.0f} min" if v is not None else f"{p} —"
+        for p, v in c["policy_training_min"].items()
+    )
+    lines += [
+        "",
+        f"{result['seeds']} seeds × {result['trials']} trials per policy and predictor "
+        f"(task {result['task']}). Build cost: N2M rollout collection "
+        f"{_fmt_min(c['n2m_collection_min'])} ({c['n2m_rollouts'] or '—'} successes), "
+        f"N2M training {_fmt_min(c['n2m_training_min'])}; policy training: {minutes}.",
+    ]
+    return lines
+
+
+def _fmt_min(value) -> str:
+    return "—" if value is None else f"{value:.0f} min"
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agg, predictors = result["aggregate"], result["predictors"]
+    policies = list(agg)
+    width = 0.8 / len(policies)
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(predictors), 3.2))
+    x = np.arange(len(predictors))
+    for j, p in enumerate(policies):
+        means = [agg[p][n]["success_mean"] for n in predictors]
+        stds = [agg[p][n]["success_std"] for n in predictors]
+        ax.bar(x + (j - (len(policies) - 1) / 2) * width, means, width, yerr=stds,
+               capsize=3, label=p)  # fmt: skip
+    ax.set_xticks(x, predictors)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success (mean ± std over seeds)")
+    ax.set_title(f"{result['task']}: {result['seeds']} seeds × {result['trials']} trials")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def run(args, command: str) -> dict:
+    seeds, trials = (QUICK_SEEDS, QUICK_TRIALS) if args.quick else (args.seeds, args.trials)
+    out_dir = args.output_dir
+    (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    runs: dict[str, list[dict]] = {}
+    for policy in args.policies:
+        path = policy_path(args.task, policy)
+        if path != "expert" and not repo_path(path).is_file():
+            raise UserError(f"--policies: no checkpoint {path} for policy {policy!r}")
+        runs[policy_label(policy)] = [
+            reposition.run(
+                args.task,
+                args.predictors,
+                trials,
+                reposition.DEFAULT_SEED + k,
+                path,
+                checkpoint=args.checkpoint,
+                workers=args.workers,
+                output=out_dir / "runs" / f"{policy_label(policy)}_seed{k}.json",
+                command=command,
+                backend=args.backend,
+                ray_address=args.ray_address,
+                mobipi_demos=args.mobipi_demos,
+            )
+            for k in range(seeds)
+        ]
+    result = {
+        "command": command,
+        "task": args.task,
+        "policies": [policy_label(p) for p in args.policies],
+        "predictors": list(args.predictors),
+        "seeds": seeds,
+        "trials": trials,
+        "base_seeds": [reposition.DEFAULT_SEED + k for k in range(seeds)],
+        "aggregate": aggregate(runs, args.predictors),
+        "costs": costs(args.task, args.policies, args.checkpoint),
+        "wall_time_s": sum(r["wall_time_s"] for rs in runs.values() for r in rs),
+    }
+    write_json(out_dir / "results.json", result)
+    (out_dir / "table.md").write_text("\n".join(table(result)) + "\n")
+    plot(result, out_dir / "success.png")
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m n2m_drake.experiments.benchmark",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--task", required=True, choices=task_names())
+    parser.add_argument("--policies", nargs="+", default=["cnn"], help="names or checkpoints")
+    parser.add_argument(
+        "--predictors", nargs="+", choices=reposition.PREDICTORS,
+        default=["oracle", "reachability", "mobipi", "n2m", "heuristic", "stay"],
+    )  # fmt: skip
+    parser.add_argument("--seeds", type=positive_int, default=6)
+    parser.add_argument("--trials", type=positive_int, default=50, help="per seed")
+    parser.add_argument("--quick", action="store_true", help=f"{QUICK_SEEDS} × {QUICK_TRIALS}")
+    parser.add_argument("--checkpoint", help="N2M checkpoint (default artifacts/checkpoints/)")
+    parser.add_argument("--mobipi_demos", help="default outputs/demos/<task>_wide")
+    parser.add_argument("--workers", type=positive_int, default=2)
+    parser.add_argument("--backend", choices=BACKENDS, default="local")
+    parser.add_argument("--ray_address")
+    parser.add_argument("--output_dir", type=Path, required=True)
+    args = parser.parse_args(argv)
+    given = sys.argv[1:] if argv is None else argv
+    result = run(args, "python -m n2m_drake.experiments.benchmark " + " ".join(map(str, given)))
+    print("\n".join(table(result)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main))
