@@ -139,3 +139,19 @@ def test_view_source_table_sets_the_simulator_views_beside_the_shipped_ones(tmp_
     # The single-predictor run takes the oracle of the task's full comparison.
     assert "0.150 m" in sim and "| 18/20 (0.90 × oracle) |" in sim  # rates, 20 vs 50 trials
     assert "- artifacts/checkpoints/views/pick_simulator.pt closed loop: `rs`" in lines
+
+
+def test_benchmark_table_gives_mean_and_spread_per_policy(tmp_path):
+    entry = {"success_mean": 0.8, "success_std": 0.1, "predict_s_mean": 0.036,
+             "predict_s_std": 0.004}  # fmt: skip
+    result = {
+        "task": "pick", "command": "python -m n2m_drake.experiments.benchmark --task pick",
+        "policies": ["cnn"], "predictors": ["n2m"], "seeds": 6, "trials": 50,
+        "aggregate": {"cnn": {"n2m": entry}},
+        "costs": {"n2m_collection_min": 14.0, "n2m_rollouts": 101, "n2m_training_min": 54.3,
+                  "policy_training_min": {"cnn": 31.0}},
+    }  # fmt: skip
+    _write(tmp_path / "artifacts/benchmark/pick/results.json", result)
+    lines = report.benchmark_table(tmp_path)
+    assert "| n2m | 0.80 ± 0.10 | 0.036 ± 0.004 |" in lines
+    assert any("6 seeds × 50 trials" in line and "training 54 min" in line for line in lines)

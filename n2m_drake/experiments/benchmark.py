@@ -24,7 +24,6 @@ the rule a person would apply. Writes ``results.json`` (atomic), ``table.md`` an
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -33,6 +32,7 @@ import numpy as np
 from n2m_drake.backends import BACKENDS
 from n2m_drake.cli import UserError, positive_int, run_main
 from n2m_drake.experiments import reposition
+from n2m_drake.experiments.n2m_tables import benchmark_result_table, load_json
 from n2m_drake.paths import repo_path
 from n2m_drake.runs import write_json
 from n2m_drake.tasks import task_names
@@ -93,9 +93,10 @@ def aggregate(runs: dict[str, list[dict]], predictors) -> dict:
 def costs(task: str, policies: list[str], checkpoint: str | None) -> dict:
     """Minutes each method cost to build, from the artifacts (None where not recorded)."""
     ckpt = repo_path(checkpoint or f"artifacts/checkpoints/{task}.pt")
-    metrics = _load(ckpt.with_suffix(".metrics.json")) or {}
-    config = _load(ckpt.with_suffix(".config.json")) or {}
-    manifest = _load(repo_path(config["data"]) / "manifest.json") if config.get("data") else None
+    metrics = load_json(ckpt.with_suffix(".metrics.json")) or {}
+    config = load_json(ckpt.with_suffix(".config.json")) or {}
+    data = config.get("data")
+    manifest = load_json(repo_path(data) / "manifest.json") if data else None
     collect_s = (manifest or {}).get("stats", {}).get("wall_time_s")
     out = {
         "n2m_collection_min": None if collect_s is None else collect_s / 60,
@@ -105,53 +106,11 @@ def costs(task: str, policies: list[str], checkpoint: str | None) -> dict:
     }
     for policy in policies:
         path = policy_path(task, policy)
-        train = _load(repo_path(path).with_name(f"{Path(path).stem}_train_metrics.json"))
+        train = load_json(repo_path(path).with_name(f"{Path(path).stem}_train_metrics.json"))
         epochs = (train or {}).get("epochs") or []
         seconds = [e["epoch_time_s"] for e in epochs if "epoch_time_s" in e]
         out["policy_training_min"][policy_label(policy)] = sum(seconds) / 60 if seconds else None
     return out
-
-
-def _load(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
-def _pm(mean, std, scale: float = 1.0, digits: int = 2) -> str:
-    if mean is None:
-        return "—"
-    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
-
-
-def table(result: dict) -> list[str]:
-    """The Markdown table: predictors as rows, each policy's success and the prediction time."""
-    agg, policies = result["aggregate"], list(result["aggregate"])
-    head = ["predictor"] + [f"success, {p} (mean ± std)" for p in policies] + ["T_inference (s)"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name in result["predictors"]:
-        cells = [_pm(agg[p][name]["success_mean"], agg[p][name]["success_std"]) for p in policies]
-        t = agg[policies[0]][name]
-        lines.append(
-            f"| {name} | "
-            + " | ".join(cells)
-            + f" | {_pm(t['predict_s_mean'], t['predict_s_std'], digits=3)} |"
-        )
-    c = result["costs"]
-    minutes = ", ".join(
-        f"{p} {v:.0f} min" if v is not None else f"{p} —"
-        for p, v in c["policy_training_min"].items()
-    )
-    lines += [
-        "",
-        f"{result['seeds']} seeds × {result['trials']} trials per policy and predictor "
-        f"(task {result['task']}). Build cost: N2M rollout collection "
-        f"{_fmt_min(c['n2m_collection_min'])} ({c['n2m_rollouts'] or '—'} successes), "
-        f"N2M training {_fmt_min(c['n2m_training_min'])}; policy training: {minutes}.",
-    ]
-    return lines
-
-
-def _fmt_min(value) -> str:
-    return "—" if value is None else f"{value:.0f} min"
 
 
 def plot(result: dict, path: Path) -> None:
@@ -221,7 +180,7 @@ def run(args, command: str) -> dict:
         "wall_time_s": sum(r["wall_time_s"] for rs in runs.values() for r in rs),
     }
     write_json(out_dir / "results.json", result)
-    (out_dir / "table.md").write_text("\n".join(table(result)) + "\n")
+    (out_dir / "table.md").write_text("\n".join(benchmark_result_table(result)) + "\n")
     plot(result, out_dir / "success.png")
     return result
 
@@ -250,7 +209,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     given = sys.argv[1:] if argv is None else argv
     result = run(args, "python -m n2m_drake.experiments.benchmark " + " ".join(map(str, given)))
-    print("\n".join(table(result)))
+    print("\n".join(benchmark_result_table(result)))
     return 0
 
 

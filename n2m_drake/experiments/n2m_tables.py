@@ -1,6 +1,6 @@
 """The README's N2M and closed-loop tables, each from its JSON artifacts (see `report`):
 shipped checkpoints and their held-out evaluation, the pretraining ablation, the training-view
-comparison, the reposition trials and the full job's runs."""
+comparison, the reposition trials, the benchmark and the full job's runs."""
 
 from __future__ import annotations
 
@@ -306,3 +306,54 @@ def sequence_table(root: Path) -> list[str]:
         ]
         lines.append("")
     return lines or ["_No sequence runs yet._"]
+
+
+def _pm(mean, std, scale: float = 1.0, digits: int = 2) -> str:
+    if mean is None:
+        return "—"
+    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
+
+
+def benchmark_result_table(result: dict) -> list[str]:
+    """The Markdown table: predictors as rows, each policy's success and the prediction time."""
+    agg, policies = result["aggregate"], list(result["aggregate"])
+    head = ["predictor"] + [f"success, {p} (mean ± std)" for p in policies] + ["T_inference (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in result["predictors"]:
+        cells = [_pm(agg[p][name]["success_mean"], agg[p][name]["success_std"]) for p in policies]
+        t = agg[policies[0]][name]
+        lines.append(
+            f"| {name} | "
+            + " | ".join(cells)
+            + f" | {_pm(t['predict_s_mean'], t['predict_s_std'], digits=3)} |"
+        )
+    c = result["costs"]
+    minutes = ", ".join(
+        f"{p} {v:.0f} min" if v is not None else f"{p} —"
+        for p, v in c["policy_training_min"].items()
+    )
+    lines += [
+        "",
+        f"{result['seeds']} seeds × {result['trials']} trials per policy and predictor "
+        f"(task {result['task']}). Build cost: N2M rollout collection "
+        f"{_fmt_min(c['n2m_collection_min'])} ({c['n2m_rollouts'] or '—'} successes), "
+        f"N2M training {_fmt_min(c['n2m_training_min'])}; policy training: {minutes}.",
+    ]
+    return lines
+
+
+def _fmt_min(value) -> str:
+    return "—" if value is None else f"{value:.0f} min"
+
+
+def benchmark_table(root: Path) -> list[str]:
+    """The benchmark runs (`experiments.benchmark --output_dir artifacts/benchmark/<task>`)."""
+    lines = []
+    for path in sorted((root / "artifacts" / "benchmark").glob("*/results.json")):
+        result = load_json(path)
+        lines += [f"**{result['task']}** — `{result['command']}`", ""]
+        lines += [*benchmark_result_table(result), ""]
+        png = path.with_name("success.png")
+        if png.is_file():
+            lines += [f"![{result['task']} benchmark]({png.relative_to(root)})", ""]
+    return lines or ["_No benchmark runs yet._"]

@@ -11,6 +11,7 @@
 - ``artifacts/checkpoints/ablation/<task>_<variant>.pt`` with the same files, and the
   encoders' ``artifacts/checkpoints/pretrained/<run>/metrics.json`` (``n2m.pretrain``),
 - ``artifacts/reposition/<task>.json`` (``experiments.reposition``),
+- ``artifacts/benchmark/<task>/results.json`` (``experiments.benchmark``),
 - ``artifacts/sequence/<task>/<name>/`` (``run_sequence --copy_to``).
 
 Each table names the command that produced its numbers.
@@ -23,6 +24,7 @@ from pathlib import Path
 
 from n2m_drake.cli import UserError, run_main
 from n2m_drake.experiments.n2m_tables import (
+    benchmark_table,
     load_json,
     n2m_table,
     pretraining_table,
@@ -136,6 +138,7 @@ def render(root: Path = REPO_ROOT) -> str:
     lines += ["", "### N2M: self-supervised pretraining ablation", "", *pretraining_table(root)]
     lines += ["", "### N2M: training views, re-rendered vs simulated", "", *view_source_table(root)]
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
+    lines += ["", "### Benchmark: predictors × policies over seeds", "", *benchmark_table(root)]
     lines += ["", "### The full job: navigate → reposition → manipulate", "", *sequence_table(root)]
     return "\n".join(lines).rstrip() + "\n"
 
