@@ -33,6 +33,7 @@ from torch import Tensor, nn
 from torch.utils.data import ConcatDataset
 
 from n2m_drake.cli import check_output_dir, nonneg_int, positive_int, run_main
+from n2m_drake.n2m.batches import collate
 from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.dataset import (
     OUTCOMES,
@@ -195,8 +196,6 @@ def pretrain(
     items (None: all of them); writes
     ``run_dir/encoder.pt`` (after every epoch) and ``metrics.json``; returns the metrics."""
     from tqdm import tqdm
-
-    from n2m_drake.n2m.train import collate
 
     encoder_cfg = encoder_cfg or PointBertConfig()
     mae = mae or MaeConfig()

@@ -1,0 +1,208 @@
+"""What an N2M training run depends on: `RunConfig` (stored as the run's ``config.json``) and
+its command line (`parse_args`, `config_from_args`), used by `n2m_drake.n2m.train`."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from n2m_drake.cli import DefaultsHelpFormatter, nonneg_int, positive_float, positive_int
+from n2m_drake.n2m.data.augment import VIEW_SOURCES, AugmentConfig
+from n2m_drake.n2m.data.render import RenderParams
+from n2m_drake.n2m.encoders import ENCODER_REGISTRY, encoder_config
+from n2m_drake.n2m.fitting import TrainConfig
+from n2m_drake.n2m.gmm import GMMHeadConfig
+from n2m_drake.n2m.losses import LossConfig
+from n2m_drake.n2m.model import ModelConfig
+from n2m_drake.tasks import make_task, task_names
+
+# config.json also records the CPU the run trained on (model, torch capability, precision).
+MACHINE_KEY = "machine"
+# Sized for ~20 training rollouts x ~100 kept views (~2k items per epoch) at ~40 ms per batch
+# item end to end on 2 cores (render + augment + grouping in the worker, bf16 step in the main
+# process); the budget shortens the plan when the data set is larger or the machine is shared.
+DEFAULT_EPOCHS = 30
+ROTATION_NOTE = """The CLI's sample transform defaults to ±30° / 0.3 m instead of the paper's
+±180° / 1 m: inference always runs in the robot's own frame (the transform is the identity
+there), the viewpoint augmentation already varies the view by ±60° / ±2 m, and at our budget
+(~25k samples) the fully rotated problem was not learned. Pick, 16 rollouts, 12-minute budget,
+held out (`n2m.evaluate`): at ±180° / 1 m the chosen pose was 0.20 m / 33° from the nearest
+success (the yaw no better than not moving); at ±30° / 0.3 m, 0.07 m / 9.5°."""
+DEBUG = {
+    "epochs": 2,
+    "batch_size": 4,
+    "max_rollouts": 4,
+    "max_items_per_epoch": 8,
+    "num_viewpoints": 12,
+    "num_workers": 0,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Everything a training run depends on (stored as ``config.json``).
+
+    Attributes:
+        task, data: the task name and the rollout directory (its manifest's task must match).
+        model, loss, optim, augment: the N2MNet, loss coefficients, optimizer and
+            augmentation configs (`optim.max_steps` is recomputed from the plan).
+        epochs: planned epochs (may be shortened by the time budget).
+        batch_size, val_fraction, split_seed, seed: data and initialisation settings.
+        max_minutes: time budget (None: unbounded).
+        num_workers: DataLoader workers (0: load in the main process).
+        max_rollouts: use only the first successful rollouts (None: all).
+        max_items_per_epoch: cap the items per epoch (None: every kept viewpoint once); each
+            epoch then trains on a fresh random subset.
+        max_val_items: validate on a fixed, seeded subset of this many validation items
+            (None: all); they are rendered once and kept in memory (~200 kB each).
+        pretrained: encoder weights from `n2m_drake.n2m.pretrain` (None: random init).
+        init_from_labels: start the head at k-means clusters of training labels.
+    """
+
+    task: str
+    data: str
+    model: ModelConfig
+    loss: LossConfig = LossConfig()
+    optim: TrainConfig = TrainConfig()
+    augment: AugmentConfig = AugmentConfig()
+    epochs: int = DEFAULT_EPOCHS
+    batch_size: int = 32
+    val_fraction: float = 0.2
+    split_seed: int = 0
+    seed: int = 0
+    max_minutes: float | None = 15.0
+    num_workers: int = 1
+    max_rollouts: int | None = None
+    max_items_per_epoch: int | None = None
+    max_val_items: int | None = 1024
+    pretrained: str | None = None
+    init_from_labels: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["model"] = self.model.to_dict()
+        for name in ("loss", "optim", "augment"):
+            out[name] = dataclasses.asdict(getattr(self, name))
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        """The config of a `to_dict` (a stored config.json's `machine` record is ignored)."""
+        data = {k: v for k, v in data.items() if k != MACHINE_KEY}
+        augment = dict(data["augment"])
+        augment["render"] = RenderParams(**augment["render"])
+        return cls(
+            **{
+                **data,
+                "model": ModelConfig.from_dict(data["model"]),
+                "loss": LossConfig(**data["loss"]),
+                "optim": TrainConfig(**data["optim"]),
+                "augment": AugmentConfig(**augment),
+            }
+        )
+
+
+def default_num_components(task: str) -> int:
+    """K = the task's number of reference poses (modes)."""
+    return int(getattr(make_task(task), "num_modes", 1))
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m n2m_drake.n2m.train",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=DefaultsHelpFormatter,
+    )
+    parser.add_argument("--task", choices=task_names())
+    parser.add_argument("--data", help="rollout directory (n2m.data.collect output)")
+    parser.add_argument("--output_dir", default="outputs/n2m_train", help="root of run dirs")
+    parser.add_argument("--encoder", default="point_bert", choices=sorted(ENCODER_REGISTRY))
+    parser.add_argument("--num_components", type=positive_int, help="K (default: the task's modes)")
+    parser.add_argument("--epochs", type=positive_int, default=DEFAULT_EPOCHS)
+    parser.add_argument("--max_minutes", type=float, default=15.0, help="<= 0: no limit")
+    parser.add_argument("--batch_size", type=positive_int, default=32)
+    parser.add_argument("--lr", type=positive_float, default=TrainConfig.lr)
+    parser.add_argument("--num_viewpoints", type=positive_int, default=AugmentConfig.num_viewpoints)
+    parser.add_argument(
+        "--rotation_deg", type=float, default=30.0,
+        help="random planar rotation of each sample, ± (the paper: 180; see ROTATION_NOTE)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--translation_m", type=float, default=0.3, help="random planar translation radius"
+    )
+    parser.add_argument(
+        "--crop_radius_m",
+        type=positive_float,
+        default=None,
+        help="workspace crop: keep points within this distance of the base (off by default)",
+    )
+    parser.add_argument(
+        "--crop_min_height_m", type=float, default=None,
+        help="workspace crop: drop points lower than this (the floor; off by default)",
+    )  # fmt: skip
+    parser.add_argument("--val_fraction", type=float, default=0.2)
+    parser.add_argument(
+        "--max_rollouts", type=positive_int, help="use the first N successful rollouts"
+    )
+    parser.add_argument(
+        "--items_per_epoch",
+        type=positive_int,
+        help="random training items per epoch (default: all)",
+    )
+    parser.add_argument(
+        "--max_val_items", type=int, default=RunConfig.max_val_items,
+        help="fixed random subset of the validation items (<= 0: all)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--num_workers",
+        type=nonneg_int,
+        default=2,
+        help="DataLoader workers (loading is the bottleneck)",
+    )
+    parser.add_argument(
+        "--view_source", default="stitched", choices=VIEW_SOURCES,
+        help="training views: S re-rendered (the paper's augmentation) or the simulator's "
+        "head camera at the same viewpoints (the upper bound; n2m.data.sim_views)",
+    )  # fmt: skip
+    parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--copy_to", type=Path, help="also copy the best checkpoint here")
+    parser.add_argument("--debug", action="store_true", help="tiny run, finishes in seconds")
+    parser.add_argument("--no_progress", action="store_true")
+    parser.add_argument("--resume", type=Path, help="run directory to continue")
+    args = parser.parse_args(argv)
+    if args.resume is None and (args.task is None or args.data is None):
+        parser.error("--task and --data are required (unless --resume)")
+    return args
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    k = args.num_components or default_num_components(args.task)
+    debug = DEBUG if args.debug else {}
+    return RunConfig(
+        task=args.task,
+        data=str(args.data),
+        model=ModelConfig(encoder=encoder_config(args.encoder), head=GMMHeadConfig(k)),
+        optim=TrainConfig(lr=args.lr, warmup_steps=2 if args.debug else 50),
+        augment=AugmentConfig(
+            num_viewpoints=debug.get("num_viewpoints", args.num_viewpoints),
+            view_source=args.view_source,
+            rotation_half_range_deg=args.rotation_deg,
+            translation_radius_m=args.translation_m,
+            crop_radius_m=args.crop_radius_m,
+            crop_min_height_m=args.crop_min_height_m,
+            seed=args.seed,
+        ),
+        epochs=debug.get("epochs", args.epochs),
+        batch_size=debug.get("batch_size", args.batch_size),
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        max_minutes=args.max_minutes if args.max_minutes and args.max_minutes > 0 else None,
+        num_workers=debug.get("num_workers", args.num_workers),
+        max_rollouts=debug.get("max_rollouts", args.max_rollouts),
+        max_items_per_epoch=debug.get("max_items_per_epoch", args.items_per_epoch),
+        max_val_items=args.max_val_items if args.max_val_items and args.max_val_items > 0 else None,
+        pretrained=args.pretrained,
+    )
