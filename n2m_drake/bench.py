@@ -135,7 +135,7 @@ def bench_n2m() -> dict:
 
 
 def bench_augment() -> dict:
-    from n2m_drake.n2m.data.augment import bench_augment as run
+    from n2m_drake.n2m.bench import bench_augment as run
 
     return run()
 

@@ -20,11 +20,23 @@ import numpy as np
 import torch
 
 from n2m_drake.cpu import native_bf16, precision
+from n2m_drake.n2m.data.augment import (
+    AugmentConfig,
+    make_sample,
+    sample_viewpoints,
+    select_viewpoints,
+)
+from n2m_drake.n2m.data.collect import capture_scene
+from n2m_drake.n2m.data.render import SceneRenderer
 from n2m_drake.n2m.fitting import Batch, TrainConfig, fit
 from n2m_drake.n2m.grouping import group_batch
+from n2m_drake.n2m.inference import N2MInference
 from n2m_drake.n2m.losses import LossConfig
 from n2m_drake.n2m.model import ModelConfig, build_model
 from n2m_drake.paths import repo_path
+from n2m_drake.policies.rollout import build_rollout
+from n2m_drake.predictors.bench import pick_scene, task_area_poses
+from n2m_drake.tasks import make_task
 
 
 def _times_ms(
@@ -150,9 +162,6 @@ def bench_n2m_inference(
     filter, forward (grouping + network), sampling, footprint; `checkpoint` (None: an untrained
     default model, same cost), `collision_free_fraction`, `num_points_in_median`.
     """
-    from n2m_drake.n2m.inference import N2MInference
-    from n2m_drake.predictors.bench import pick_scene, task_area_poses
-
     path = repo_path(checkpoint) if checkpoint else None
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(num_threads)
@@ -192,3 +201,52 @@ def bench_n2m_inference(
         return out
     finally:
         torch.set_num_threads(previous_threads)
+
+
+def bench_augment(seed: int = 0, repeats: int = 3) -> dict:
+    """Times viewpoint augmentation of one pick scene (design §9 target: 300 views ≤ 1 s).
+
+    `views300_s`: render S from 300 viewpoints (z-buffer + splat depth test, no rejection),
+    the best of `repeats` wall times; `select300_s`: the whole selection of 300 candidates
+    (footprint, field of view, render, occlusion); `sample_ms`: one `make_sample`.
+    """
+    task = make_task("pick")
+    station, _, diagram = build_rollout(task, task.make_expert(None), seed)
+    context = diagram.CreateDefaultContext()
+    label = task.reference_poses(station, context)[0]
+    station.set_base_pose(context, label)
+    scene = capture_scene(station, context, task)
+    config = AugmentConfig()
+    rng = np.random.default_rng(seed)
+    poses = sample_viewpoints(label, config, rng)
+    t = time.perf_counter()
+    renderer = SceneRenderer(scene.cloud.xyz, scene.camera, config.render)
+    prepare_s = time.perf_counter() - t
+    render_wall, render_cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        result = renderer.render(poses)
+        render_wall.append(time.perf_counter() - t)
+        render_cpu.append(time.process_time() - c)
+    select_wall = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        views = select_viewpoints(renderer, scene.cloud.xyz, scene.p_WTarget, poses, config)
+        select_wall.append(time.perf_counter() - t)
+    t = time.perf_counter()
+    num_samples = min(20, len(views.poses_WB))
+    for k in range(num_samples):
+        make_sample(scene.cloud, views.indices[k], views.poses_WB[k], label, config, rng)
+    sample_ms = 1e3 * (time.perf_counter() - t) / max(1, num_samples)
+    return {
+        "views300_s": min(render_wall),
+        "views300_median_s": float(np.median(render_wall)),
+        "views300_cpu_s": min(render_cpu),
+        "prepare_s": prepare_s,
+        "select300_s": min(select_wall),
+        "kept_of_300": len(views.poses_WB),
+        "scene_points": len(scene.cloud),
+        "mean_view_points": float(np.mean([len(i) for i in result.indices])),
+        "sample_ms": sample_ms,
+        **{f"rejected_{k}": v for k, v in views.counts().items() if k != "kept"},
+    }

@@ -24,7 +24,6 @@ from the generator passed in; `AugmentConfig.seed` seeds the ones the dataset ma
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -341,59 +340,3 @@ def make_sample(
         X_WF=X_WF,
         X_WB_view=np.asarray(X_WB_view, dtype=np.float64).copy(),
     )
-
-
-# -- benchmark --------------------------------------------------------------------------------
-
-
-def bench_augment(seed: int = 0, repeats: int = 3) -> dict:
-    """Times viewpoint augmentation of one pick scene (design §9 target: 300 views ≤ 1 s).
-
-    `views300_s`: render S from 300 viewpoints (z-buffer + splat depth test, no rejection),
-    the best of `repeats` wall times; `select300_s`: the whole selection of 300 candidates
-    (footprint, field of view, render, occlusion); `sample_ms`: one `make_sample`.
-    """
-    from n2m_drake.n2m.data.collect import capture_scene
-    from n2m_drake.policies.rollout import build_rollout
-    from n2m_drake.tasks import make_task
-
-    task = make_task("pick")
-    station, _, diagram = build_rollout(task, task.make_expert(None), seed)
-    context = diagram.CreateDefaultContext()
-    label = task.reference_poses(station, context)[0]
-    station.set_base_pose(context, label)
-    scene = capture_scene(station, context, task)
-    config = AugmentConfig()
-    rng = np.random.default_rng(seed)
-    poses = sample_viewpoints(label, config, rng)
-    t = time.perf_counter()
-    renderer = SceneRenderer(scene.cloud.xyz, scene.camera, config.render)
-    prepare_s = time.perf_counter() - t
-    render_wall, render_cpu = [], []
-    for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        result = renderer.render(poses)
-        render_wall.append(time.perf_counter() - t)
-        render_cpu.append(time.process_time() - c)
-    select_wall = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        views = select_viewpoints(renderer, scene.cloud.xyz, scene.p_WTarget, poses, config)
-        select_wall.append(time.perf_counter() - t)
-    t = time.perf_counter()
-    num_samples = min(20, len(views.poses_WB))
-    for k in range(num_samples):
-        make_sample(scene.cloud, views.indices[k], views.poses_WB[k], label, config, rng)
-    sample_ms = 1e3 * (time.perf_counter() - t) / max(1, num_samples)
-    return {
-        "views300_s": min(render_wall),
-        "views300_median_s": float(np.median(render_wall)),
-        "views300_cpu_s": min(render_cpu),
-        "prepare_s": prepare_s,
-        "select300_s": min(select_wall),
-        "kept_of_300": len(views.poses_WB),
-        "scene_points": len(scene.cloud),
-        "mean_view_points": float(np.mean([len(i) for i in result.indices])),
-        "sample_ms": sample_ms,
-        **{f"rejected_{k}": v for k, v in views.counts().items() if k != "kept"},
-    }

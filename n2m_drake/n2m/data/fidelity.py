@@ -37,12 +37,16 @@ from n2m_drake.n2m.data.augment import (
     sample_viewpoints,
     select_viewpoints,
 )
+from n2m_drake.n2m.data.collect import capture_scene
 from n2m_drake.n2m.data.render import (
     RenderParams,
     SceneRenderer,
     camera_poses_W,
     snap_to_pixel_rays,
 )
+from n2m_drake.policies.rollout import StartPose, build_rollout
+from n2m_drake.runs import write_json
+from n2m_drake.tasks import make_task
 
 NEAR_DEPTH_M = 2.0
 THRESHOLDS = {
@@ -95,10 +99,6 @@ def measure_fidelity(
 ) -> dict:
     """Captures S at a collection start pose and compares rendered and real views (see the
     module docstring); `max_distance_m` keeps only viewpoints that close to the capture pose."""
-    from n2m_drake.n2m.data.collect import capture_scene
-    from n2m_drake.policies.rollout import StartPose, build_rollout
-    from n2m_drake.tasks import make_task
-
     config = config if config is not None else AugmentConfig()
     render = render if render is not None else config.render
     task = make_task(task_name)
@@ -186,8 +186,6 @@ def main(argv=None) -> int:
     result["summary"]["wall_time_s"] = time.perf_counter() - t
     print(json.dumps(result["summary"], indent=2))
     if args.output is not None:
-        from n2m_drake.runs import write_json
-
         write_json(args.output, result)
     return 0
 
