@@ -2,36 +2,43 @@
 
 :func:`run_tasks` calls ``on_result(task, fn(task))`` in this process for every task, on
 either backend, with the same tasks giving the same results (each task carries its seeds;
-workers run one thread each, `initializer`):
+workers run one torch thread each, `initializer`; wall-clock fields such as a prediction's
+time of course differ):
 
 - ``Backend("local", workers=W)``: W spawned processes (`pool.run_pool`, which stops cleanly
-  on SIGTERM / Ctrl-C);
+  on SIGTERM / Ctrl-C). With W = 1 the tasks run in this process: an exception is retried,
+  but a crash in C++ code ends the run.
 - ``Backend("ray", workers=W, address=A)``: Ray tasks, at most W in flight;
-  ``ray.init(address=A)`` joins a running cluster, ``address=None`` starts a local Ray with
-  ``num_cpus=W`` (tests, a laptop). Ray is imported only here.
+  ``ray.init(address=A)`` joins a running cluster (its nodes need this package installed and
+  the repository's artifacts at the same paths), ``address=None`` starts a private local Ray
+  with ``num_cpus=W`` (tests, a laptop). Ray is imported only here.
 
 A task that raises, or whose worker dies (killed, out of memory, a crash in the simulator's C++
 code), is retried ``retries`` times (default once); if it fails again ``on_result`` gets a
 :class:`TaskFailed` naming the error instead of a result, so the caller records a failed trial
-rather than losing the run. On the local backend a dying worker breaks the whole process pool:
-every task in flight then counts one attempt and is resubmitted to a fresh pool.
+rather than losing the run. On the local backend a dying worker breaks the whole process pool
+and takes the tasks in flight with it: when several were in flight none is charged, and each
+is rerun alone in a fresh pool, so only the task that kills its worker spends its attempts.
+There is no per-task timeout: the simulation's own time limits end a trial.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import functools
+import signal
 import traceback
 from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
 from n2m_drake.cli import StopSignalError
-from n2m_drake.pool import SignalStop, run_pool
+from n2m_drake.pool import STOP_SIGNALS, SignalStop, run_pool
 
 BACKENDS = ("local", "ray")
+_END = object()
 
 
 @dataclass(frozen=True)
@@ -39,7 +46,7 @@ class Backend:
     """Attributes:
     kind: ``local`` (worker processes) or ``ray``.
     workers: processes (local) or tasks in flight (ray).
-    address: Ray cluster address (``auto``, ``ray://host:10001``); None: a local Ray.
+    address: Ray cluster address (``auto``, ``ray://host:10001``); None: a private local Ray.
     retries: extra attempts for a task that raised or whose worker died.
     """
 
@@ -53,6 +60,8 @@ class Backend:
             raise ValueError(f"backend {self.kind!r}: choose one of {', '.join(BACKENDS)}")
         if self.workers < 1 or self.retries < 0:
             raise ValueError("backend: workers must be >= 1 and retries >= 0")
+        if self.address is not None and self.kind != "ray":
+            raise ValueError("backend: a Ray address needs the ray backend")
 
 
 @dataclass(frozen=True)
@@ -68,17 +77,26 @@ class _Error:
     message: str
 
 
+def _first_line(e: BaseException) -> str:
+    return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}"
+
+
 def _guarded(fn: Callable[[Any], Any], task: Any) -> Any:
-    """``fn(task)``, or the error it raised as a value (so one bad trial cannot end a pool)."""
+    """``fn(task)``, or the error it raised as a value (so one bad trial cannot end a pool).
+    A stop request (`StopSignalError`, raised in this process on the in-process path) is not
+    a trial's failure: it propagates."""
     try:
         return fn(task)
+    except StopSignalError:
+        raise
     except Exception as e:  # noqa: BLE001 - every failure of a trial is recorded, then retried
         last = traceback.extract_tb(e.__traceback__)[-1]
-        return _Error(f"{type(e).__name__}: {e} ({last.filename}:{last.lineno})")
+        return _Error(f"{_first_line(e)} ({last.filename}:{last.lineno})")
 
 
 class _Attempts:
-    """The task queue with its retry bookkeeping, shared by both backends."""
+    """The task queue with its retry bookkeeping, shared by both backends. Items are
+    (key, task); a key counts the attempts of one task."""
 
     def __init__(self, tasks: Iterable[Any], retries: int, on_result):
         self._fresh = iter(tasks)
@@ -89,17 +107,22 @@ class _Attempts:
         self.on_result = on_result
 
     def next(self) -> tuple[int, Any] | None:
-        """The next (key, task): a retry first, else a fresh task; None when none is left."""
+        """The next item: a retry first, else a fresh task; None when none is left."""
         if self._retry:
-            item = self._retry.popleft()
-        else:
-            task = next(self._fresh, None)
-            if task is None:
-                return None
-            item = (self._next_key, task)
-            self._next_key += 1
+            return self.start(self._retry.popleft())
+        task = next(self._fresh, _END)
+        if task is _END:
+            return None
+        self._next_key += 1
+        return self.start((self._next_key - 1, task))
+
+    def start(self, item: tuple[int, Any]) -> tuple[int, Any]:
+        """Charges one attempt to ``item``."""
         self._count[item[0]] = self._count.get(item[0], 0) + 1
         return item
+
+    def uncharge(self, item: tuple[int, Any]) -> None:
+        self._count[item[0]] -= 1
 
     def failed(self, item: tuple[int, Any], message: str) -> None:
         """Retries ``item`` or, its attempts spent, reports it as a `TaskFailed`."""
@@ -137,42 +160,61 @@ def run_tasks(
 
 def _run_local(fn, attempts: _Attempts, workers: int, initializer) -> None:
     in_flight: dict[int, tuple[int, Any]] = {}
+    suspects: deque[tuple[int, Any]] = deque()  # were in flight when a worker died
 
-    def next_task(_: int):
-        item = attempts.next()
-        if item is not None:
-            in_flight[item[0]] = item
+    def next_task(num_in_flight: int):
+        if suspects:  # each alone in the pool, so a death names its task
+            if num_in_flight:
+                return None
+            item = attempts.start(suspects.popleft())
+        elif any(key in isolated for key in in_flight):
+            return None
+        else:
+            item = attempts.next()
+            if item is None:
+                return None
+        in_flight[item[0]] = item
         return item
 
     def record(item, value) -> None:
         in_flight.pop(item[0], None)
+        isolated.discard(item[0])
         attempts.result(item, value)
 
+    isolated: set[int] = set()
     call = functools.partial(_keyed, functools.partial(_guarded, fn))
     while True:
         try:
             run_pool(call, next_task, record, workers=workers, initializer=initializer)
             return
-        except concurrent.futures.process.BrokenProcessPool as e:
-            # A worker died: the pool is gone with every task in flight; each counts an attempt.
-            for item in list(in_flight.values()):
-                attempts.failed(item, f"worker died ({e})")
+        except BrokenProcessPool as e:
+            # A worker died and the pool with it, taking every task in flight.
+            items = list(in_flight.values())
             in_flight.clear()
+            if len(items) == 1:
+                isolated.discard(items[0][0])
+                attempts.failed(items[0], f"worker died ({e})")
+                continue
+            for item in items:
+                attempts.uncharge(item)
+                isolated.add(item[0])
+                suspects.append(item)
 
 
 def _keyed(fn, item: tuple[int, Any]) -> Any:
     return fn(item[1])
 
 
-_RAY_INITIALIZED = False
+_RAY_INITIALIZED: set[str] = set()
 
 
 def _ray_call(fn, initializer, task):
-    """A Ray task: the initializer once per worker process, then the guarded call."""
-    global _RAY_INITIALIZED
-    if initializer is not None and not _RAY_INITIALIZED:
-        initializer()
-        _RAY_INITIALIZED = True
+    """A Ray task: each initializer once per worker process, then the guarded call."""
+    if initializer is not None:
+        name = f"{initializer.__module__}.{initializer.__qualname__}"
+        if name not in _RAY_INITIALIZED:
+            initializer()
+            _RAY_INITIALIZED.add(name)
     return _guarded(fn, task)
 
 
@@ -182,8 +224,18 @@ def _run_ray(fn, attempts: _Attempts, backend: Backend, initializer) -> None:
 
     started = not ray.is_initialized()
     if started:
-        kwargs = {"address": backend.address} if backend.address else {"num_cpus": backend.workers}
-        ray.init(**kwargs, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        handlers = {s: signal.getsignal(s) for s in STOP_SIGNALS}  # ray.init replaces them
+        try:
+            ray.init(
+                address=backend.address or "local",
+                num_cpus=None if backend.address else backend.workers,
+                include_dashboard=False,
+                log_to_driver=False,
+                configure_logging=False,
+            )
+        finally:
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
     remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
     pending: dict[Any, tuple[int, Any]] = {}
     stop = SignalStop()
@@ -194,24 +246,29 @@ def _run_ray(fn, attempts: _Attempts, backend: Backend, initializer) -> None:
                     pending[remote.remote(fn, initializer, item[1])] = item
                 if not pending:
                     return
-                with stop.armed_section():
-                    (ref,), _ = ray.wait(list(pending), num_returns=1)
-                item = pending.pop(ref)
-                try:
-                    value = ray.get(ref)
-                except RayError as e:  # the worker died, or Ray lost the task
-                    attempts.failed(item, f"{type(e).__name__}: {str(e).splitlines()[0]}")
-                else:
-                    attempts.result(item, value)
+                # Ray's wait swallows exceptions raised by signal handlers: poll instead.
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+                for ref in ready:
+                    item = pending.pop(ref)
+                    try:
+                        value = ray.get(ref)
+                    except RayError as e:  # the worker died, or Ray lost the task
+                        attempts.failed(item, _first_line(e))
+                    else:
+                        attempts.result(item, value)
                 stop.check()
     except StopSignalError:
-        for ref, item in list(pending.items()):
+        ready = []
+        if pending:
+            ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0,
+                                fetch_local=False)  # fmt: skip
+        for ref in ready:
             with contextlib.suppress(RayError):
-                if ray.wait([ref], timeout=0)[0]:
-                    attempts.result(item, ray.get(ref))
-                    continue
-                ray.cancel(ref, force=True)
+                attempts.result(pending.pop(ref), ray.get(ref))
         raise
     finally:
+        for ref in pending:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
         if started:
             ray.shutdown()

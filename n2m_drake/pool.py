@@ -148,7 +148,8 @@ def run_pool(
                     done, _ = concurrent.futures.wait(
                         pending, return_when=concurrent.futures.FIRST_COMPLETED
                     )
-                for future in done:
+                # Successes first: a failed future raises, and results beside it are kept.
+                for future in sorted(done, key=lambda f: f.exception() is not None):
                     on_result(pending.pop(future), future.result())
                 stop.check()
             finished = True

@@ -4,11 +4,13 @@ dies or that raises is retried once, then recorded as failed."""
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from n2m_drake.backends import Backend, TaskFailed, run_tasks
+from n2m_drake.cli import StopSignalError, UserError
 
 
 def _square(x: int) -> int:
@@ -25,6 +27,16 @@ def _die_once(task: tuple[str, int]) -> int:
     return x + 100
 
 
+def _dies_always_beside_a_slow_sibling(x: int) -> int:
+    """Task 0 always kills its worker; task 1 is slow, so it is in flight when that happens."""
+    if x == 0:
+        time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGKILL)
+    if x == 1:
+        time.sleep(2.0)
+    return x
+
+
 def _always_raises(x: int) -> int:
     if x == 1:
         raise RuntimeError("simulation diverged")
@@ -32,8 +44,11 @@ def _always_raises(x: int) -> int:
 
 
 def _collect(fn, tasks, backend) -> dict:
-    out = {}
-    run_tasks(fn, tasks, lambda t, r: out.__setitem__(t, r), backend)
+    """{task: result}; fails if a task is reported twice."""
+    seen = []
+    run_tasks(fn, tasks, lambda t, r: seen.append((t, r)), backend)
+    out = dict(seen)
+    assert len(out) == len(seen), f"a task was reported twice: {seen}"
     return out
 
 
@@ -76,13 +91,42 @@ def test_a_task_failing_every_attempt_is_reported_not_raised(kind, request):
     assert "simulation diverged" in out[1].error
 
 
-def test_a_killed_worker_without_retries_is_reported(tmp_path):
-    marker = str(tmp_path / "once")
-    out = _collect(_die_once, [(marker, x) for x in range(3)], Backend(workers=2, retries=0))
-    failed = out[(marker, 2)]
-    assert isinstance(failed, TaskFailed) and "worker died" in failed.error
+def test_a_killed_worker_without_retries_is_reported():
+    out = _collect(_dies_always_beside_a_slow_sibling, range(2), Backend(workers=2, retries=0))
+    assert out[1] == 1
+    assert isinstance(out[0], TaskFailed) and "worker died" in out[0].error
+    assert out[0].attempts == 1
+
+
+def test_only_the_task_that_kills_its_worker_spends_attempts():
+    out = _collect(_dies_always_beside_a_slow_sibling, range(3), Backend(workers=2, retries=1))
+    assert out[1] == 1 and out[2] == 2  # in flight when the pool broke, yet not charged
+    assert isinstance(out[0], TaskFailed) and out[0].attempts == 2
+
+
+def test_in_process_errors_of_the_caller_propagate():
+    """workers=1 runs in this process: an error of `on_result` (the caller's) is not a trial
+    failure to retry."""
+
+    def on_result(task, result):
+        raise UserError("disk full")
+
+    with pytest.raises(UserError, match="disk full"):
+        run_tasks(_square, range(2), on_result, Backend(workers=1))
+
+
+def test_a_stop_request_in_process_is_not_a_failed_trial():
+    def stop(x):
+        raise StopSignalError(signal.SIGTERM)
+
+    seen = []
+    with pytest.raises(StopSignalError):
+        run_tasks(stop, range(2), lambda t, r: seen.append(r), Backend(workers=1, retries=0))
+    assert seen == []
 
 
 def test_bad_backend_is_a_clear_error():
     with pytest.raises(ValueError, match="choose one of local, ray"):
         Backend("slurm")
+    with pytest.raises(ValueError, match="needs the ray backend"):
+        Backend("local", address="auto")

@@ -37,9 +37,9 @@ def test_aggregation_over_seeds_of_hand_made_trials():
     assert agg["predict_s_mean"] == pytest.approx(sum(times) / len(times))
 
 
-def test_one_seed_has_zero_spread():
+def test_one_seed_has_no_spread():
     agg = benchmark.aggregate({"cnn": [_result([True, False], [0.1, 0.1])]}, ["n2m"])
-    assert agg["cnn"]["n2m"]["success_std"] == 0.0
+    assert agg["cnn"]["n2m"]["success_std"] is None  # no spread from one seed, not 0
 
 
 def test_policy_names_resolve_to_shipped_checkpoints():

@@ -93,6 +93,13 @@ def test_a_trial_that_fails_every_attempt_is_a_recorded_failure(tmp_path, monkey
     assert "simulation diverged" in row["error"] and row["attempts"] == 2
     summary = result["summary"]["oracle"]
     assert (summary["successes"], summary["trials"], summary["trial_errors"]) == (2, 3, 1)
+    # A rerun tries the failed trial again (a transient failure is not kept for good) and
+    # reports only the trials asked for.
+    monkeypatch.setattr(reposition, "run_reposition_trial", lambda t: _row(t.index, oracle=(1, 0)))
+    result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=1, output=out)
+    assert result["summary"]["oracle"]["successes"] == 3
+    result = reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out)
+    assert [r["trial"] for r in result["trials"]] == [0, 1]
 
 
 def test_mobipi_without_demonstrations_is_a_clear_error(tmp_path):

@@ -34,7 +34,7 @@ from n2m_drake.cli import UserError, positive_int, run_main
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.n2m_tables import benchmark_result_table, load_json
 from n2m_drake.paths import repo_path
-from n2m_drake.runs import write_json
+from n2m_drake.runs import write_atomic, write_json
 from n2m_drake.tasks import task_names
 
 QUICK_SEEDS, QUICK_TRIALS = 2, 2
@@ -53,10 +53,11 @@ def policy_label(policy: str) -> str:
 
 
 def _mean_std(values) -> tuple[float | None, float | None]:
+    """Mean and sample standard deviation; the spread of a single value is None, not 0."""
     values = [float(v) for v in values]
     if not values:
         return None, None
-    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else None
     return float(np.mean(values)), std
 
 
@@ -126,7 +127,7 @@ def plot(result: dict, path: Path) -> None:
     x = np.arange(len(predictors))
     for j, p in enumerate(policies):
         means = [agg[p][n]["success_mean"] for n in predictors]
-        stds = [agg[p][n]["success_std"] for n in predictors]
+        stds = [agg[p][n]["success_std"] or 0.0 for n in predictors]
         ax.bar(x + (j - (len(policies) - 1) / 2) * width, means, width, yerr=stds,
                capsize=3, label=p)  # fmt: skip
     ax.set_xticks(x, predictors)
@@ -180,7 +181,7 @@ def run(args, command: str) -> dict:
         "wall_time_s": sum(r["wall_time_s"] for rs in runs.values() for r in rs),
     }
     write_json(out_dir / "results.json", result)
-    (out_dir / "table.md").write_text("\n".join(benchmark_result_table(result)) + "\n")
+    write_atomic(out_dir / "table.md", ("\n".join(benchmark_result_table(result)) + "\n").encode())
     plot(result, out_dir / "success.png")
     return result
 

@@ -311,6 +311,8 @@ def sequence_table(root: Path) -> list[str]:
 def _pm(mean, std, scale: float = 1.0, digits: int = 2) -> str:
     if mean is None:
         return "—"
+    if std is None:  # one seed: no spread to report
+        return f"{mean * scale:.{digits}f}"
     return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
 
 
@@ -320,7 +322,15 @@ def benchmark_result_table(result: dict) -> list[str]:
     head = ["predictor"] + [f"success, {p} (mean ± std)" for p in policies] + ["T_inference (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name in result["predictors"]:
-        cells = [_pm(agg[p][name]["success_mean"], agg[p][name]["success_std"]) for p in policies]
+        cells = [
+            _pm(agg[p][name]["success_mean"], agg[p][name]["success_std"])
+            + (
+                f" ({agg[p][name]['trial_errors']} failed trials)"
+                if agg[p][name].get("trial_errors")
+                else ""
+            )
+            for p in policies
+        ]
         t = agg[policies[0]][name]
         lines.append(
             f"| {name} | "
@@ -328,6 +338,7 @@ def benchmark_result_table(result: dict) -> list[str]:
             + f" | {_pm(t['predict_s_mean'], t['predict_s_std'], digits=3)} |"
         )
     c = result["costs"]
+    rollouts = "—" if c["n2m_rollouts"] is None else c["n2m_rollouts"]
     minutes = ", ".join(
         f"{p} {v:.0f} min" if v is not None else f"{p} —"
         for p, v in c["policy_training_min"].items()
@@ -336,7 +347,7 @@ def benchmark_result_table(result: dict) -> list[str]:
         "",
         f"{result['seeds']} seeds × {result['trials']} trials per policy and predictor "
         f"(task {result['task']}). Build cost: N2M rollout collection "
-        f"{_fmt_min(c['n2m_collection_min'])} ({c['n2m_rollouts'] or '—'} successes), "
+        f"{_fmt_min(c['n2m_collection_min'])} ({rollouts} successes), "
         f"N2M training {_fmt_min(c['n2m_training_min'])}; policy training: {minutes}.",
     ]
     return lines

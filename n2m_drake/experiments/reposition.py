@@ -157,7 +157,12 @@ def run_reposition_trial(trial: RepositionTrial) -> dict:
     for name in trial.predictors:
         prediction = _predictor(trial, name, station, context).predict(observation)
         if prediction.X_WB is None:
-            row[name] = {"success": False, "reason": "no_pose", "pose": None}
+            row[name] = {
+                "success": False,
+                "reason": "no_pose",
+                "pose": None,
+                "predict_s": prediction.time_s,
+            }
             continue
         pose = np.asarray(prediction.X_WB, dtype=float)
         outcome = rollout(task, manipulation, StartPose(world=tuple(pose)), trial.seed)
@@ -206,6 +211,13 @@ def summarize(rows: list[dict], predictors, num_modes: int = 1) -> dict:
     return summary
 
 
+def _probe_scene(task_name: str):
+    """A station and context of the task's default scene (to build a predictor once)."""
+    task = make_task(task_name)
+    station, _, diagram = build_rollout(task, task.make_expert(None), 0)
+    return station, diagram.CreateDefaultContext()
+
+
 def _digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
@@ -238,6 +250,10 @@ def run(
                 f"--mobipi_demos: no demonstrations in {demos} (Mobi-π scores views against "
                 "the policy's training observations; collect them with policies.collect_demos)"
             )
+        try:  # here, not in every trial: bad demos or encoder fail once, clearly
+            _predictor(probe, "mobipi", *_probe_scene(task_name))
+        except ValueError as e:
+            raise UserError(f"--mobipi_demos: {e}") from None
     params = {
         "task": task_name,
         "policy": policy,
@@ -253,6 +269,7 @@ def run(
         params["policy_sha256"] = _digest(repo_path(policy))
     if "mobipi" in predictors:
         params["mobipi_demos"] = demos
+        params["mobipi_demos_sha256"] = _digest(repo_path(demos) / "manifest.json")
     rows: dict[int, dict] = {}
     if output is not None and output.is_file() and output.stat().st_size > 0:
         previous = json.loads(output.read_text())
@@ -261,12 +278,13 @@ def run(
                 f"--output: {output} holds a run with {previous.get('params')}, not {params}; "
                 "use the same parameters to resume, or another --output"
             )
-        rows = {int(r["trial"]): r for r in previous.get("trials", [])}
+        # A trial that failed on every attempt (a worker killed, a lost node) is run again.
+        rows = {int(r["trial"]): r for r in previous.get("trials", []) if "error" not in r}
     num_modes = make_task(task_name).num_modes
     t0 = time.perf_counter()
 
     def result() -> dict:
-        ordered = [rows[i] for i in sorted(rows)]
+        ordered = [rows[i] for i in sorted(rows) if i < trials]
         return {
             **params,
             "params": params,

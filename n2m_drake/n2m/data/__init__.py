@@ -6,7 +6,8 @@
   collection region, then the policy runs; resumable, parallel, stops at N successes.
 - `render`: `SceneRenderer`, the vectorized z-buffer that renders S from new head-camera poses.
 - `augment`: `AugmentConfig`, viewpoint sampling and rejection (collision, out of view,
-  occluded), samples (random planar transform, 8192 points, noise), `n2m.bench.bench_augment()` times it.
+  occluded), samples (random planar transform, 8192 points, noise); `n2m.bench.bench_augment()`
+  times it.
 - `dataset`: `N2MDataset` (split by rollout, on-disk viewpoint cache) and `make_dataloader`.
 - `fidelity`: rendered views against the real `RgbdSensor` (``python -m …fidelity``).
 - `visualize`: ``python -m n2m_drake.n2m.data.visualize`` — a PNG of S, the label, the
