@@ -155,3 +155,13 @@ def test_benchmark_table_gives_mean_and_spread_per_policy(tmp_path):
     lines = report.benchmark_table(tmp_path)
     assert "| n2m | 0.80 ± 0.10 | 0.036 ± 0.004 |" in lines
     assert any("6 seeds × 50 trials" in line and "training 54 min" in line for line in lines)
+
+
+def test_task_area_cell_counts_poses_the_expert_solves_and_the_policy_does_not():
+    def ev(results):
+        return {"successes": sum(results), "num_trials": len(results),
+                "trials": [{"seed": i, "success": r} for i, r in enumerate(results)]}  # fmt: skip
+
+    cell = report.task_area_cell(ev([True, False, False, True]), ev([True, True, False, False]))
+    assert cell == "2/4 (expert 2/4; 1 expert-only)"
+    assert report.task_area_cell(None, None) == "—"

@@ -74,9 +74,32 @@ def bench_table(bench: dict | None) -> list[str]:
     return lines
 
 
+def _eval_cell(m: dict | None) -> tuple[str, str | None]:
+    if m is None:
+        return "—", None
+    lo, hi = m["success_rate_ci95"]
+    cell = f"{m['successes']}/{m['num_trials']} ({m['success_rate']:.2f}, 95% CI {lo:.2f}–{hi:.2f})"
+    return cell, f"`{m.get('command', '')}`"
+
+
+def task_area_cell(policy: dict | None, expert: dict | None) -> str:
+    """The policy over the task area, the expert on the same seeded poses, and how many of
+    them the expert succeeds from and the policy does not."""
+    if policy is None:
+        return "—"
+    cell = f"{policy['successes']}/{policy['num_trials']}"
+    if expert is None:
+        return cell
+    ok = {t["seed"]: t["success"] for t in expert["trials"]}
+    gap = sum(1 for t in policy["trials"] if ok.get(t["seed"]) and not t["success"])
+    return f"{cell} (expert {expert['successes']}/{expert['num_trials']}; {gap} expert-only)"
+
+
 def policy_table(root: Path) -> list[str]:
     """Each shipped policy at its reference pose and, where measured, over the basin square
-    (0.2 × 0.2 m, ±10° around the reference: `policies.evaluate --poses region:basin`)."""
+    (0.2 × 0.2 m, ±10° around the reference: `policies.evaluate --poses region:basin`) and
+    over the task area (2 × 2 m, ±30°: `--poses region:task_area`, beside the expert on the
+    same poses — the pose sensitivity)."""
     rows = []
     for path in sorted((root / "artifacts" / "policies").glob("*/*_eval_reference.json")):
         cells, commands = [], []
@@ -84,25 +107,23 @@ def policy_table(root: Path) -> list[str]:
             load_json(path),
             load_json(path.with_name(path.name.replace("reference", "basin"))),
         ):
-            if m is None:
-                cells.append("—")
-                continue
-            lo, hi = m["success_rate_ci95"]
-            cells.append(
-                f"{m['successes']}/{m['num_trials']} ({m['success_rate']:.2f}, "
-                f"95% CI {lo:.2f}–{hi:.2f})"
-            )
-            commands.append(f"`{m.get('command', '')}`")
+            cell, command = _eval_cell(m)
+            cells.append(cell)
+            commands += [command] if command else []
+        area = load_json(path.with_name(path.name.replace("reference", "task_area")))
+        expert = load_json(path.with_name("expert_eval_task_area.json"))
+        commands += [f"`{x['command']}`" for x in (area, expert) if x and x.get("command")]
         m = load_json(path)
         rows.append(
-            f"| {m['task']} | {m['policy']} | {cells[0]} | {cells[1]} | {'; '.join(commands)} |"
+            f"| {m['task']} | {m['policy']} | {cells[0]} | {cells[1]} | "
+            f"{task_area_cell(area, expert)} | {'; '.join(commands)} |"
         )
     if not rows:
         return ["_No policy evaluations yet._"]
     return [
         "| task | policy | success at the reference pose | over the basin square "
-        "(0.2 × 0.2 m, ±10°) | commands |",
-        "|---|---|---|---|---|",
+        "(0.2 × 0.2 m, ±10°) | over the task area (2 × 2 m, ±30°) | commands |",
+        "|---|---|---|---|---|---|",
         *rows,
     ]
 
