@@ -16,7 +16,9 @@ reaching over the bin without the arm crossing the base. Why there: an operator 
 picked an object from a table keeps it on the arm's side and drives up alongside the bin, so
 the hand does not sweep the box across the base's front; a person asked where to park picks
 "0.5 m in front, facing it" (the Heuristic), which puts the bin straight ahead: 33° of
-heading and ≥ 0.1 m from this pose, outside the ±10° basin the demonstrations teach.
+heading and ≥ 0.1 m from this pose. Measured, the CNN taught here succeeds from there too
+(``artifacts/reposition/drop.json``): its basin in bearing is wider than the demos' ±10°, and
+drop is limited by reach (over the task area the expert itself succeeds from few poses).
 Demonstrations start within ±8 cm in depth, ±12 cm laterally and ±10° of it
 (`DropTask.demo_spread`, the pick task's spread): the bin is 0.59 m from the arm's base, so
 the hand reaches it from every start, and the base's front corner stays ≥ 8 cm clear of the
