@@ -98,8 +98,8 @@ def test_a_trial_that_fails_every_attempt_is_a_recorded_failure(tmp_path, monkey
     monkeypatch.setattr(reposition, "run_reposition_trial", lambda t: _row(t.index, oracle=(1, 0)))
     result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=1, output=out)
     assert result["summary"]["oracle"]["successes"] == 3
-    result = reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out)
-    assert [r["trial"] for r in result["trials"]] == [0, 1]
+    with pytest.raises(UserError, match="already holds 3 trials"):  # no silent truncation
+        reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out)
 
 
 def test_mobipi_without_demonstrations_is_a_clear_error(tmp_path):

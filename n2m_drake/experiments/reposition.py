@@ -20,7 +20,8 @@ Trials run in ``--workers`` local processes, or on a Ray cluster with ``--backen
 (`n2m_drake.backends`). A trial that raises or whose worker dies is retried once, then
 recorded as failed (``error``; every predictor ``trial_error``). The output JSON is rewritten
 atomically after every trial, and a rerun of the same command resumes, redoing nothing
-finished (other parameters in an existing output are an error). ``n2m`` uses
+finished except failed trials, which run again (other parameters, or fewer ``--trials``
+than the output holds, are an error). ``n2m`` uses
 ``--checkpoint`` (default ``artifacts/checkpoints/<task>.pt``); ``mobipi`` scores renders of
 the trial's scene against the first frames of ``--mobipi_demos`` (default
 ``outputs/demos/<task>_wide``, the policy's demonstrations) with the policy's encoder;
@@ -280,11 +281,16 @@ def run(
             )
         # A trial that failed on every attempt (a worker killed, a lost node) is run again.
         rows = {int(r["trial"]): r for r in previous.get("trials", []) if "error" not in r}
+        if rows and max(rows) >= trials:
+            raise UserError(
+                f"--output: {output} already holds {max(rows) + 1} trials, more than "
+                f"--trials {trials}; ask for at least as many, or use another --output"
+            )
     num_modes = make_task(task_name).num_modes
     t0 = time.perf_counter()
 
     def result() -> dict:
-        ordered = [rows[i] for i in sorted(rows) if i < trials]
+        ordered = [rows[i] for i in sorted(rows)]
         return {
             **params,
             "params": params,
