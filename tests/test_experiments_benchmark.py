@@ -80,3 +80,16 @@ def test_missing_policy_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(UserError, match="no checkpoint"):
         benchmark.main(["--task", "pick", "--policies", "nonexistent", "--predictors", "stay",
                         "--quick", "--output_dir", str(tmp_path)])  # fmt: skip
+
+
+def test_two_policies_with_one_name_are_refused(tmp_path):
+    from n2m_drake.cli import UserError
+
+    with pytest.raises(UserError, match="share a name"):
+        benchmark.main(["--task", "pick", "--policies", "a/cnn.pt", "b/cnn.pt", "--predictors",
+                        "stay", "--quick", "--output_dir", str(tmp_path)])  # fmt: skip
+
+
+def test_a_ray_address_without_the_ray_backend_is_refused(tmp_path):
+    with pytest.raises(SystemExit):
+        benchmark.main(["--task", "pick", "--ray_address", "auto", "--output_dir", str(tmp_path)])

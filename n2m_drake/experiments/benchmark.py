@@ -146,6 +146,9 @@ def run(args, command: str) -> dict:
     seeds, trials = (QUICK_SEEDS, QUICK_TRIALS) if args.quick else (args.seeds, args.trials)
     out_dir = args.output_dir
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    labels = [policy_label(p) for p in args.policies]
+    if len(set(labels)) != len(labels):
+        raise UserError(f"--policies: two policies share a name ({labels}); their runs would mix")
     runs: dict[str, list[dict]] = {}
     for policy in args.policies:
         path = policy_path(args.task, policy)
@@ -208,6 +211,8 @@ def main(argv=None) -> int:
     parser.add_argument("--ray_address")
     parser.add_argument("--output_dir", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.ray_address and args.backend != "ray":
+        parser.error("--ray_address needs --backend ray")
     given = sys.argv[1:] if argv is None else argv
     result = run(args, "python -m n2m_drake.experiments.benchmark " + " ".join(map(str, given)))
     print("\n".join(benchmark_result_table(result)))

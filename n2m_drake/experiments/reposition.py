@@ -354,6 +354,8 @@ def main(argv=None) -> int:
     parser.add_argument("--ray_address", help="Ray cluster (default: start a local Ray)")
     parser.add_argument("--output", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.ray_address and args.backend != "ray":
+        parser.error("--ray_address needs --backend ray")
     check_output_file(args.output)
     policy = args.policy or f"artifacts/policies/{args.task}/cnn.pt"
     given = sys.argv[1:] if argv is None else argv
