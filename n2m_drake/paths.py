@@ -16,6 +16,16 @@ ARTIFACTS_DIR = REPO_ROOT / "artifacts"
 OUTPUTS_DIR = REPO_ROOT / "outputs"
 
 
+def shipped_policy(task: str, name: str = "cnn") -> str:
+    """The repo-relative checkpoint of task `task`'s shipped policy `name`."""
+    return f"artifacts/policies/{task}/{name}.pt"
+
+
+def shipped_n2m_checkpoint(task: str) -> str:
+    """The repo-relative N2M checkpoint shipped for task `task`."""
+    return f"artifacts/checkpoints/{task}.pt"
+
+
 def repo_path(path: str | os.PathLike) -> Path:
     """`path` if it is absolute, else `REPO_ROOT / path`."""
     p = Path(path)

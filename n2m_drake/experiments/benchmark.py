@@ -24,6 +24,7 @@ the rule a person would apply. Writes ``results.json`` (atomic), ``table.md`` an
 from __future__ import annotations
 
 import argparse
+import io
 import sys
 from pathlib import Path
 
@@ -33,7 +34,7 @@ from n2m_drake.backends import BACKENDS
 from n2m_drake.cli import UserError, positive_int, run_main
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.n2m_tables import benchmark_result_table, load_json
-from n2m_drake.paths import repo_path
+from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
 from n2m_drake.runs import write_atomic, write_json
 from n2m_drake.tasks import task_names
 
@@ -45,7 +46,7 @@ def policy_path(task: str, policy: str) -> str:
     path itself; ``expert`` stays the scripted expert."""
     if policy == "expert" or policy.endswith(".pt"):
         return policy
-    return f"artifacts/policies/{task}/{policy}.pt"
+    return shipped_policy(task, policy)
 
 
 def policy_label(policy: str) -> str:
@@ -93,7 +94,7 @@ def aggregate(runs: dict[str, list[dict]], predictors) -> dict:
 
 def costs(task: str, policies: list[str], checkpoint: str | None) -> dict:
     """Minutes each method cost to build, from the artifacts (None where not recorded)."""
-    ckpt = repo_path(checkpoint or f"artifacts/checkpoints/{task}.pt")
+    ckpt = repo_path(checkpoint or shipped_n2m_checkpoint(task))
     metrics = load_json(ckpt.with_suffix(".metrics.json")) or {}
     config = load_json(ckpt.with_suffix(".config.json")) or {}
     data = config.get("data")
@@ -136,10 +137,10 @@ def plot(result: dict, path: Path) -> None:
     ax.set_title(f"{result['task']}: {result['seeds']} seeds × {result['trials']} trials")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=120)
     plt.close(fig)
-    tmp.replace(path)
+    write_atomic(path, png.getvalue())
 
 
 def run(args, command: str) -> dict:

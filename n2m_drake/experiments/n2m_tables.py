@@ -339,22 +339,15 @@ def benchmark_result_table(result: dict) -> list[str]:
         )
     c = result["costs"]
     rollouts = "—" if c["n2m_rollouts"] is None else c["n2m_rollouts"]
-    minutes = ", ".join(
-        f"{p} {v:.0f} min" if v is not None else f"{p} —"
-        for p, v in c["policy_training_min"].items()
-    )
+    minutes = ", ".join(f"{p} {_fmt(v, 0, ' min')}" for p, v in c["policy_training_min"].items())
     lines += [
         "",
         f"{result['seeds']} seeds × {result['trials']} trials per policy and predictor "
         f"(task {result['task']}). Build cost: N2M rollout collection "
-        f"{_fmt_min(c['n2m_collection_min'])} ({rollouts} successes), "
-        f"N2M training {_fmt_min(c['n2m_training_min'])}; policy training: {minutes}.",
+        f"{_fmt(c['n2m_collection_min'], 0, ' min')} ({rollouts} successes), "
+        f"N2M training {_fmt(c['n2m_training_min'], 0, ' min')}; policy training: {minutes}.",
     ]
     return lines
-
-
-def _fmt_min(value) -> str:
-    return "—" if value is None else f"{value:.0f} min"
 
 
 def benchmark_table(root: Path) -> list[str]:

@@ -44,7 +44,7 @@ import numpy as np
 
 from n2m_drake.backends import BACKENDS, Backend, TaskFailed, run_tasks
 from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
-from n2m_drake.paths import repo_path
+from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
 from n2m_drake.policies.rollout import (
     StartPose,
     build_rollout,
@@ -86,7 +86,7 @@ def predictor_configs(
     learned `policy`'s encoder (patch statistics for the expert) against `mobipi_demos`."""
     encoder = policy.checkpoint if policy is not None and policy.kind == "learned" else ""
     return {
-        "n2m": N2M(checkpoint=checkpoint or f"artifacts/checkpoints/{task_name}.pt"),
+        "n2m": N2M(checkpoint=checkpoint or shipped_n2m_checkpoint(task_name)),
         "stay": Stay(),
         "oracle": Oracle(),
         "heuristic": Heuristic(),
@@ -260,7 +260,7 @@ def run(
         "policy": policy,
         "predictors": list(predictors),
         "seed": seed,
-        "checkpoint": checkpoint or f"artifacts/checkpoints/{task_name}.pt",
+        "checkpoint": checkpoint or shipped_n2m_checkpoint(task_name),
     }
     # The files' contents, not only their paths: a retrained checkpoint or policy at the same
     # path must not resume (and silently keep) trials of the old one.
@@ -357,7 +357,7 @@ def main(argv=None) -> int:
     if args.ray_address and args.backend != "ray":
         parser.error("--ray_address needs --backend ray")
     check_output_file(args.output)
-    policy = args.policy or f"artifacts/policies/{args.task}/cnn.pt"
+    policy = args.policy or shipped_policy(args.task)
     given = sys.argv[1:] if argv is None else argv
     result = run(
         args.task,

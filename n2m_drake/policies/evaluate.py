@@ -35,7 +35,7 @@ from n2m_drake.cli import (
     positive_int,
     run_main,
 )
-from n2m_drake.paths import ARTIFACTS_DIR
+from n2m_drake.paths import repo_path, shipped_policy
 from n2m_drake.policies.rollout import StartPose
 from n2m_drake.policies.trials import (
     PolicySpec,
@@ -60,7 +60,7 @@ def resolve_policy(task: str, policy: str | None) -> PolicySpec:
     policy = policy or DEFAULT_POLICY
     path = Path(policy)
     if path.suffix != ".pt":
-        path = ARTIFACTS_DIR / "policies" / task / f"{policy}.pt"
+        path = repo_path(shipped_policy(task, policy))
     if not path.is_file():
         raise UserError(f"--policy: no policy checkpoint at {path} (train one with policies.train)")
     return check_policy(PolicySpec("learned", str(path)))

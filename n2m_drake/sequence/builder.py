@@ -20,7 +20,7 @@ from pydrake.geometry import Meshcat
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
 from n2m_drake.control.diff_ik import TcpKinematics
-from n2m_drake.paths import repo_path
+from n2m_drake.paths import repo_path, shipped_policy
 from n2m_drake.planning.ompl_planner import BasePlanner
 from n2m_drake.planning.trajectory import Limits
 from n2m_drake.policies.learned import CheckpointError
@@ -72,7 +72,7 @@ def stage_label(config) -> str:
 def _stage_policy(stage: StageConfig, task, where: str):
     if stage.policy == EXPERT_POLICY:
         return task.make_expert(None), True
-    path = stage.policy or f"artifacts/policies/{stage.task}/cnn.pt"
+    path = stage.policy or shipped_policy(stage.task)
     try:
         return load_policy(repo_path(path), expect_task=stage.task), False
     except CheckpointError as e:
