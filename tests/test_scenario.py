@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 
 from n2m_drake.scenario import TASKS, Scenario, ScenarioError, load_scenario, scenario_to_yaml
+from n2m_drake.tasks import make_task
 
 DIAGRAMS = Path(__file__).resolve().parent.parent / "diagrams"
 
@@ -89,3 +90,28 @@ def test_unknown_top_level_key_is_rejected():
 def test_invalid_yaml_is_rejected():
     with pytest.raises(ScenarioError, match="not valid YAML"):
         load_scenario(data="{seed: [1, 2")
+
+
+def test_a_task_in_a_sequence_layout_takes_its_scene_and_keeps_its_robot():
+    drop = make_task("drop")
+    own = drop.scenario(3)
+    laid = drop.scenario(3, layout="pick_drop")
+    sequence = load_scenario(filename=DIAGRAMS / "pick_drop.yaml")
+
+    def models(scenario):
+        return [d.add_model.name for d in scenario.directives if d.add_model]
+
+    assert laid.task == "drop" and laid.seed == 3
+    assert models(laid) == models(sequence) == ["room", "table", "chip_box", "trash_bin"]
+    assert [r.model for r in laid.randomization] == [r.model for r in sequence.randomization]
+    # The robot stays the task's: drop's gripper starts closed around the box.
+    assert laid.robot.arm.gripper_start_width_m == own.robot.arm.gripper_start_width_m == 0.0
+    own_models = models(drop.scenario(3, layout="drop"))
+    assert own_models == models(own) == ["room", "trash_bin", "chip_box"]
+
+
+def test_a_layout_that_does_not_run_the_task_is_refused():
+    with pytest.raises(ScenarioError, match="not 'close_drawer'"):
+        make_task("close_drawer").scenario(0, layout="pick_drop")
+    with pytest.raises(ScenarioError, match="does not exist"):
+        make_task("drop").scenario(0, layout="no_such_scene")

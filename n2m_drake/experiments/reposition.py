@@ -27,7 +27,8 @@ the trial's scene against the first frames of ``--mobipi_demos`` (default
 ``outputs/demos/<task>_wide``, the policy's demonstrations) with the policy's encoder;
 ``--policy`` defaults to the task's shipped CNN. The summary gives successes with 95 %
 intervals per predictor and, for several reference poses, which mode each predicted pose
-went to.
+went to. ``--layout pick_drop`` runs the trials in the full job's scenes instead of the
+task's own (the scene of `Task.scenario`'s layout; e.g. drop with pick_drop's table in view).
 """
 
 from __future__ import annotations
@@ -106,6 +107,7 @@ class RepositionTrial:
     policy: PolicySpec
     checkpoint: str | None = None
     mobipi_demos: str | None = None
+    layout: str | None = None
 
 
 _CACHE: dict = {}
@@ -143,7 +145,9 @@ def run_reposition_trial(trial: RepositionTrial) -> dict:
     """One trial in this process (see the module docstring); returns its JSON row."""
     task = make_task(trial.task)
     manipulation = make_policy(trial.policy, task)
-    station, _, diagram = build_rollout(task, task.make_expert(None), trial.seed)
+    station, _, diagram = build_rollout(
+        task, task.make_expert(None), trial.seed, layout=trial.layout
+    )
     context = diagram.CreateDefaultContext()
     nav = navigation_pose(task, station, context, trial.seed, trial.index)
     place_robot(task, station, context, nav, trial.seed)
@@ -166,7 +170,9 @@ def run_reposition_trial(trial: RepositionTrial) -> dict:
             }
             continue
         pose = np.asarray(prediction.X_WB, dtype=float)
-        outcome = rollout(task, manipulation, StartPose(world=tuple(pose)), trial.seed)
+        outcome = rollout(
+            task, manipulation, StartPose(world=tuple(pose)), trial.seed, layout=trial.layout
+        )
         row[name] = {
             "success": bool(outcome.success),
             "reason": outcome.reason,
@@ -237,8 +243,10 @@ def run(
     backend: str = "local",
     ray_address: str | None = None,
     mobipi_demos: str | None = None,
+    layout: str | None = None,
 ) -> dict:
-    """Runs (or resumes, from `output`) the trials; returns the result dict."""
+    """Runs (or resumes, from `output`) the trials; returns the result dict. `layout`: the
+    scenes of another scenario that runs the task (`Task.scenario`), e.g. ``pick_drop``."""
     spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(repo_path(policy)))
     check_policy(spec)
     probe = RepositionTrial(0, task_name, 0, tuple(predictors), spec, checkpoint, mobipi_demos)
@@ -262,6 +270,9 @@ def run(
         "seed": seed,
         "checkpoint": checkpoint or shipped_n2m_checkpoint(task_name),
     }
+    if layout:
+        make_task(task_name).scenario(0, layout=layout)  # a bad layout fails here, clearly
+        params["layout"] = layout
     # The files' contents, not only their paths: a retrained checkpoint or policy at the same
     # path must not resume (and silently keep) trials of the old one.
     if "n2m" in predictors:
@@ -302,7 +313,14 @@ def run(
 
     todo = (
         RepositionTrial(
-            i, task_name, seed * 1_000_000 + i, tuple(predictors), spec, checkpoint, mobipi_demos
+            i,
+            task_name,
+            seed * 1_000_000 + i,
+            tuple(predictors),
+            spec,
+            checkpoint,
+            mobipi_demos,
+            layout,
         )
         for i in range(trials)
         if i not in rows
@@ -349,6 +367,10 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--mobipi_demos", help="Mobi-π's reference observations (default outputs/demos/<task>_wide)"
     )
+    parser.add_argument(
+        "--layout",
+        help="the scenes of another scenario that runs the task (e.g. pick_drop for pick, drop)",
+    )
     parser.add_argument("--workers", type=positive_int, default=2, help="processes / in flight")
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument("--ray_address", help="Ray cluster (default: start a local Ray)")
@@ -371,6 +393,7 @@ def main(argv=None) -> int:
         backend=args.backend,
         ray_address=args.ray_address,
         mobipi_demos=args.mobipi_demos,
+        layout=args.layout,
         command="python -m n2m_drake.experiments.reposition " + " ".join(map(str, given)),
     )
     write_json(args.output, result)

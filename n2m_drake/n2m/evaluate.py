@@ -149,9 +149,11 @@ def evaluate(
         if rollout.index not in held_out:
             continue
         reference_W = np.asarray(rollout.metadata["X_WB_reference"], dtype=float).reshape(-1, 3)
-        # The rollout's own scene (same seed: layout and task state), the robot at navigation
-        # poses around the reference of the label's mode, as the sequence brings it there.
-        station, _, diagram = build_rollout(task, task.make_expert(None), rollout.seed)
+        # The rollout's own scene (same seed and layout: scene and task state), the robot at
+        # navigation poses around the reference of the label's mode, as the sequence brings it.
+        station, _, diagram = build_rollout(
+            task, task.make_expert(None), rollout.seed, layout=rollout.metadata.get("layout")
+        )
         context = diagram.CreateDefaultContext()
         place_robot(task, station, context, rollout.X_WB, rollout.seed)
         rng = np.random.default_rng([seed, rollout.seed, EVAL_STREAM])

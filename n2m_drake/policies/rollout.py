@@ -89,9 +89,18 @@ class Outcome:
         return d
 
 
-def build_rollout(task: Task, policy, seed: int, *, overrides: str | None = None, **controller_kw):
-    """Builds station + policy controller for one trial; returns (station, controller, diagram)."""
-    scenario = task.scenario(seed, overrides)
+def build_rollout(
+    task: Task,
+    policy,
+    seed: int,
+    *,
+    overrides: str | None = None,
+    layout: str | None = None,
+    **controller_kw,
+):
+    """Builds station + policy controller for one trial; returns (station, controller, diagram).
+    ``layout``: the scene of another scenario that runs the task (`Task.scenario`)."""
+    scenario = task.scenario(seed, overrides, layout)
     # Rollouts capture head-camera clouds on demand; no 10 Hz streaming cost.
     scenario.head_camera.fps = 0.0
     station = build_station(scenario)
@@ -195,13 +204,14 @@ def rollout(
     record: bool = False,
     action_noise_m: float = 0.0,
     overrides: str | None = None,
+    layout: str | None = None,
     start_hook: Callable[[Any, Any], Any] | None = None,
 ) -> Outcome:
     """Runs ``policy`` for ``task`` from ``start`` (a StartPose or a world pose) with ``seed``.
 
     ``start_hook(station, context)``, if given, runs once the base is at the start pose and the
     task is reset, before the first step; its return value is ``Outcome.start_data`` (N2M data
-    collection captures the scene cloud there).
+    collection captures the scene cloud there). ``layout``: see `build_rollout`.
     """
     t_wall = time.perf_counter()
     if not isinstance(start, StartPose):
@@ -212,6 +222,7 @@ def rollout(
         policy,
         seed,
         overrides=overrides,
+        layout=layout,
         record=record,
         action_noise_m=action_noise_m,
         noise_seed=int(np.random.default_rng([seed, NOISE_STREAM]).integers(2**31)),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from n2m_drake.tasks.base import Task, TaskMonitor, TaskStatus
+from n2m_drake.tasks.base import SEQUENCES, Task, TaskMonitor, TaskStatus, stages
 
 
 def _pick():
@@ -32,15 +32,6 @@ def _close_door():
 _TASKS = {"pick": _pick, "drop": _drop, "close_drawer": _close_drawer, "close_door": _close_door}
 
 
-# Sequences of manipulation tasks (the scenario task names them; each stage is a task above).
-SEQUENCES = {"pick_drop": ("pick", "drop")}
-
-
-def stages(name: str) -> tuple[str, ...]:
-    """The manipulation tasks a scenario task runs: its stages, or the task itself."""
-    return SEQUENCES.get(name, (name,))
-
-
 def task_names() -> list[str]:
     return sorted(_TASKS)
 
@@ -54,4 +45,12 @@ def make_task(name: str) -> Task:
     return factory()
 
 
-__all__ = ["Task", "TaskMonitor", "TaskStatus", "make_task", "task_names"]
+__all__ = [
+    "SEQUENCES",
+    "Task",
+    "TaskMonitor",
+    "TaskStatus",
+    "make_task",
+    "stages",
+    "task_names",
+]

@@ -16,7 +16,16 @@ import numpy as np
 from pydrake.multibody.tree import BodyIndex
 
 from n2m_drake.paths import DIAGRAMS_DIR
-from n2m_drake.scenario import Scenario, load_scenario
+from n2m_drake.scenario import Scenario, ScenarioError, load_scenario
+
+# Sequences of manipulation tasks (the scenario task names them; each stage is a task).
+SEQUENCES = {"pick_drop": ("pick", "drop")}
+
+
+def stages(name: str) -> tuple[str, ...]:
+    """The manipulation tasks a scenario task runs: its stages, or the task itself."""
+    return SEQUENCES.get(name, (name,))
+
 
 # Robot bodies allowed to touch the scene (they do the manipulating).
 MANIPULATING_BODIES = ("panda_leftfinger", "panda_rightfinger", "panda_hand")
@@ -45,9 +54,25 @@ class Task(ABC):
     #: predictor). Each task sets and justifies its own.
     demo_spread: tuple[float, float, float] = (0.08, 0.12, 10.0)
 
-    def scenario(self, seed: int, overrides: str | None = None) -> Scenario:
-        """The task's scenario with ``seed`` (and optional YAML overrides)."""
+    def scenario(
+        self, seed: int, overrides: str | None = None, layout: str | None = None
+    ) -> Scenario:
+        """The task's scenario with ``seed`` (and optional YAML overrides).
+
+        ``layout`` names another scenario of ``diagrams/`` that runs this task — a sequence
+        with it as a stage, e.g. ``pick_drop`` for drop — whose scene (directives and
+        randomization) replaces the task's own; the robot, cameras and everything else stay
+        the task's. So a model is trained or evaluated in the layouts a sequence uses.
+        """
         scenario = load_scenario(filename=DIAGRAMS_DIR / f"{self.name}.yaml", data=overrides)
+        if layout and layout != self.name:
+            scene = load_scenario(filename=DIAGRAMS_DIR / f"{layout}.yaml")
+            if self.name not in stages(scene.task):
+                raise ScenarioError(
+                    f"layout {layout!r} runs {stages(scene.task)}, not {self.name!r}: a layout "
+                    "must be a scenario whose task is this one or has it as a stage"
+                )
+            scenario.directives, scenario.randomization = scene.directives, scene.randomization
         scenario.seed = int(seed)
         return scenario
 

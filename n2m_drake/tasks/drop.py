@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.math import SpatialVelocity
 
 from n2m_drake.policies.expert import Keyframe, KeyframeExpert
 from n2m_drake.station import FINGER_JOINTS
@@ -143,9 +142,9 @@ class DropTask(Task):
             joint.set_translation(plant_context, START_FINGER_M)
             joint.set_translation_rate(plant_context, 0.0)
         X_WT = plant.GetFrameByName(TCP_FRAME, station.arm_instance).CalcPoseInWorld(plant_context)
-        box = plant.GetBodyByName(BOX_BODY)
-        plant.SetFreeBodyPose(plant_context, box, X_WO_held(X_WT))
-        plant.SetFreeBodySpatialVelocity(plant_context, box, SpatialVelocity.Zero())
+        # In world, whatever frame the box's joint hangs from (pick_drop's layout parents it
+        # to the table top).
+        station.set_free_body_pose_in_world(context, BOX_BODY, X_WO_held(X_WT))
 
     def make_monitor(self, station, context) -> DropMonitor:
         return DropMonitor(station, context, self.timeout_s)

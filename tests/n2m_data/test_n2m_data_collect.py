@@ -15,6 +15,7 @@ from n2m_drake.n2m.data.rollouts import (
     save_rollout,
 )
 from n2m_drake.policies.trials import PolicySpec
+from n2m_drake.scenario import ScenarioError
 from n2m_drake.station import build_station
 from n2m_drake.tasks import make_task
 from n2m_drake.tasks.regions import offset_pose, target_in_view
@@ -30,6 +31,7 @@ def fake_trials(monkeypatch, scene_factory):
         if trial.index == calls["die_at"]:
             raise KeyboardInterrupt  # the run is killed while this trial is in flight
         calls["indices"].append(trial.index)
+        calls.setdefault("layouts", []).append(trial.layout)
         small = cloud.select(np.arange(0, len(cloud), 50))
         rollout = Rollout(
             trial.index,
@@ -112,6 +114,29 @@ def test_real_pick_trial_records_scene_and_camera(tmp_path):
     assert 0.0 < cam.robot_mask.mean() < 0.5
     assert (cam.z_near_m, cam.z_far_m) == (0.1, 6.0)
     assert 0.6 < rollout.p_WTarget[2] < 1.0 and set(meta["scene_offsets"]) == {"table", "chip_box"}
+
+
+def test_layouts_take_turns_per_round_of_reference_poses(tmp_path, fake_trials):
+    from n2m_drake.n2m.data.collect import trial_layout
+
+    # close_drawer's two sides each meet both layouts: (0, a) (1, a) (0, b) (1, b) ...
+    assert [trial_layout(i, ("a", "b"), 2) for i in range(6)] == list("aabbaa")
+    assert trial_layout(5, (), 2) is None
+    collect_module.collect(
+        "drop", PolicySpec("expert"), tmp_path, 4, layouts=("drop", "pick_drop"), progress=False
+    )
+    assert fake_trials["layouts"][:4] == ["drop", "pick_drop", "drop", "pick_drop"]
+    assert read_manifest(tmp_path)["collect"]["layouts"] == ["drop", "pick_drop"]
+    with pytest.raises(UserError, match="use the same parameters"):  # not mixed into one set
+        collect_module.collect("drop", PolicySpec("expert"), tmp_path, 5, progress=False)
+
+
+def test_a_layout_that_does_not_run_the_task_is_refused_before_any_trial(tmp_path, fake_trials):
+    with pytest.raises(ScenarioError, match="not 'pick'"):
+        collect_module.collect(
+            "pick", PolicySpec("expert"), tmp_path, 1, layouts=("drop",), progress=False
+        )
+    assert fake_trials["indices"] == []
 
 
 def test_trials_cycle_through_the_reference_poses():

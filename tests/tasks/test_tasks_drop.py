@@ -158,3 +158,17 @@ def test_start_inside_the_bin_is_reported():
     outcome = rollout(task, task.make_expert(None), StartPose(offset=(0.45, 0.0, 0.0)), seed=2)
     assert not outcome.success
     assert outcome.reason.startswith("start_in_collision")
+
+
+def test_in_pick_drop_layout_the_box_starts_in_the_gripper_too():
+    # pick_drop parents the box's free joint to the table top: the reset must still put it
+    # between the fingers (in world), not at the hand's world pose taken relative to the table.
+    task = make_task("drop")
+    station, _, diagram = build_rollout(task, _Wait(), seed=4, layout="pick_drop")
+    context = diagram.CreateDefaultContext()
+    assert station.plant.HasModelInstanceNamed("table")
+    (pose,) = task.reference_poses(station, context)
+    place_robot(task, station, context, pose, 4)
+    X_TO = _box_in_tcp(station, context)
+    assert np.linalg.norm(X_TO.translation()) < 0.05
+    assert start_in_collision(station, context) is None

@@ -21,6 +21,9 @@ that were already running finish and are kept as well). SIGTERM or Ctrl-C stops 
 and keeps every finished trial; a stopped or killed run resumes where it stopped, losing at
 most the trials in flight. ``--policy`` is ``expert`` (the task's scripted expert) or the
 path of a learned-policy checkpoint, loaded and checked before any worker starts.
+``--layouts drop pick_drop`` takes the trials' scenes in turn from those scenarios (a stage's
+task in the full job's layout: `Task.scenario`), so a stage's N2M learns the sequence's
+scenes too; each rollout records its layout, and evaluation rebuilds that scene.
 """
 
 from __future__ import annotations
@@ -132,6 +135,13 @@ class CollectTrial:
     policy: PolicySpec
     capture: str = "task_area"
     num_capture_poses: int = 3
+    layout: str | None = None
+
+
+def trial_layout(index: int, layouts: tuple[str, ...], num_modes: int) -> str | None:
+    """Trial `index`'s layout: the layouts take turns per round of the K reference poses, so
+    every (reference pose, layout) pair gets the same share; None for the task's own scene."""
+    return layouts[(index // num_modes) % len(layouts)] if layouts else None
 
 
 def collect_start(index: int, region: str, num_modes: int) -> StartPose:
@@ -150,6 +160,7 @@ def run_collect_trial(trial: CollectTrial) -> dict:
         policy,
         collect_start(trial.index, trial.region, task.num_modes),
         trial.seed,
+        layout=trial.layout,
         start_hook=lambda station, context: capture_scene(
             station,
             context,
@@ -181,6 +192,7 @@ def run_collect_trial(trial: CollectTrial) -> dict:
             "task": trial.task,
             "policy": trial.policy.label(),
             "region": trial.region,
+            "layout": trial.layout or trial.task,
             "reason": outcome.reason,
             "X_WB_reference": outcome.X_WB_reference,
             "sim_time_s": outcome.sim_time_s,
@@ -208,16 +220,25 @@ def collect(
     progress: bool = True,
     capture: str = "task_area",
     num_capture_poses: int = 3,
+    layouts: tuple[str, ...] = (),
 ) -> dict:
     """Runs trials until the directory holds `successes` successful rollouts (or
     `max_attempts` trials in all); returns the manifest's stats. `capture`: where S is
     captured from — ``task_area`` (`num_capture_poses` seeded poses, `capture_poses`) or
-    ``start`` (the start pose itself: leaks the label, kept for the leak measurement)."""
+    ``start`` (the start pose itself: leaks the label, kept for the leak measurement).
+    `layouts`: scenarios whose scenes the trials take in turn (`trial_layout`; a task name is
+    its own scene) instead of the task's own alone."""
     if capture not in CAPTURE_MODES:
         raise UserError(f"capture must be one of {CAPTURE_MODES}, not {capture!r}")
     params = {"base_seed": base_seed, "region": region, "capture": capture}
     if capture == "task_area":
         params["num_capture_poses"] = int(num_capture_poses)
+    layouts = tuple(layouts)
+    if layouts:
+        for layout in layouts:  # a bad layout fails here, not in every worker
+            make_task(task).scenario(0, layout=layout)
+        params["layouts"] = list(layouts)
+    num_modes = make_task(task).num_modes
     check_policy(policy)
     writer = RolloutWriter(output_dir, task, policy.label(), collect=params)
     if writer.manifest["collect"] != params:
@@ -239,6 +260,7 @@ def collect(
             policy,
             capture,
             num_capture_poses,
+            trial_layout(i, layouts, num_modes),
         )
 
     def need_more(in_flight: int) -> bool:
@@ -318,6 +340,11 @@ def main(argv=None) -> int:
         "--num_capture_poses", type=positive_int, default=3,
         help="task-area poses S is stitched from (each a turn in place)",
     )  # fmt: skip
+    parser.add_argument(
+        "--layouts", nargs="+", default=(),
+        help="scenarios whose scenes the trials take in turn, e.g. 'drop pick_drop': the "
+        "task's own and the full job's (default: the task's own only)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.output_dir)
     if args.policy == "expert":
@@ -337,6 +364,7 @@ def main(argv=None) -> int:
         max_attempts=args.max_attempts,
         capture=args.capture,
         num_capture_poses=args.num_capture_poses,
+        layouts=tuple(args.layouts),
     )
     print(
         f"{args.task}/{policy.label()}: {stats['successes']} successes in {stats['attempts']} "

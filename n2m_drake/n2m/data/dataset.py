@@ -161,6 +161,7 @@ class N2MDataset(Dataset):
                         rollout.seed,
                         views.poses_WB,
                         self.config.voxel_m,
+                        rollout.metadata.get("layout"),
                     )
                     for rollout, views, path in zip(self.rollouts, self.views, files, strict=True)
                 ],

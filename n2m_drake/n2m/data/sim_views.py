@@ -35,11 +35,16 @@ _VERSION = 1
 
 
 def capture_views(
-    task_name: str, seed: int, poses_WB: np.ndarray, voxel_m: float | None
+    task_name: str,
+    seed: int,
+    poses_WB: np.ndarray,
+    voxel_m: float | None,
+    layout: str | None = None,
 ) -> list[PointCloudXYZRGB]:
-    """The head camera's world-frame clouds at `poses_WB` (n, 3) in trial `seed`'s scene."""
+    """The head camera's world-frame clouds at `poses_WB` (n, 3) in trial `seed`'s scene (of
+    `layout`, `Task.scenario`)."""
     task = make_task(task_name)
-    station, _, diagram = build_rollout(task, task.make_expert(None), int(seed))
+    station, _, diagram = build_rollout(task, task.make_expert(None), int(seed), layout=layout)
     context = diagram.CreateDefaultContext()
     views = []
     for X_WB in np.asarray(poses_WB, dtype=np.float64):
@@ -82,7 +87,7 @@ class SimulatorViews:
 
 @dataclasses.dataclass(frozen=True)
 class ViewJob:
-    """One rollout's cache entry: where, which scene (task, seed), which viewpoints."""
+    """One rollout's cache entry: where, which scene (task, seed, layout), which viewpoints."""
 
     cache_dir: Path
     rollout_file: Path
@@ -90,6 +95,7 @@ class ViewJob:
     seed: int
     poses_WB: np.ndarray
     voxel_m: float | None
+    layout: str | None = None
 
     @functools.cached_property
     def paths(self) -> tuple[Path, Path]:
@@ -120,7 +126,7 @@ def _load_or_capture(job: ViewJob) -> SimulatorViews:
 
 
 def _capture(job: ViewJob) -> SimulatorViews:
-    views = capture_views(job.task_name, job.seed, job.poses_WB, job.voxel_m)
+    views = capture_views(job.task_name, job.seed, job.poses_WB, job.voxel_m, job.layout)
     offsets = np.concatenate([[0], np.cumsum([len(v) for v in views])]).astype(np.int64)
     rows = [np.column_stack([v.xyz, v.rgb]).astype(np.float32) for v in views]
     points = np.concatenate(rows) if rows else np.zeros((0, 6), np.float32)  # none kept
