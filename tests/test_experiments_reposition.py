@@ -7,6 +7,7 @@ import pytest
 
 from n2m_drake.cli import UserError
 from n2m_drake.experiments import reposition
+from n2m_drake.scenario import ScenarioError
 
 
 def test_oracle_pose_lets_the_expert_succeed(tmp_path):
@@ -65,6 +66,23 @@ def test_resume_redoes_nothing_and_refuses_other_parameters(tmp_path, monkeypatc
     assert json.loads(out.read_text())["summary"]["oracle"]["trials"] == 5
     with pytest.raises(UserError, match="same parameters"):
         reposition.run("pick", ["oracle"], 5, 6, "expert", **kwargs)
+
+
+def test_a_layout_reaches_every_trial_and_is_part_of_the_parameters(tmp_path, monkeypatch):
+    layouts = []
+
+    def fake(trial):
+        layouts.append(trial.layout)
+        return _row(trial.index, oracle=(True, 0))
+
+    monkeypatch.setattr(reposition, "run_reposition_trial", fake)
+    out = tmp_path / "r.json"
+    result = reposition.run("drop", ["oracle"], 2, 5, "expert", output=out, layout="pick_drop")
+    assert layouts == ["pick_drop", "pick_drop"] and result["params"]["layout"] == "pick_drop"
+    with pytest.raises(UserError, match="same parameters"):  # drop's own scenes: another run
+        reposition.run("drop", ["oracle"], 2, 5, "expert", output=out)
+    with pytest.raises(ScenarioError, match="not 'close_drawer'"):
+        reposition.run("close_drawer", ["oracle"], 1, 5, "expert", layout="pick_drop")
 
 
 def test_a_retrained_policy_at_the_same_path_does_not_resume(tmp_path, monkeypatch):
