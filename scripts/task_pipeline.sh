@@ -8,7 +8,9 @@
 #
 # Sizes (environment, defaults below): DEMOS, POLICY_EPOCHS, POLICY_MINUTES, SUCCESSES,
 # N2M_ITEMS, N2M_MINUTES, TRIALS, PRETRAINED (an encoder.pt, optional), N2M_TRAIN_ARGS (more
-# n2m.train flags, e.g. "--view_source simulator --crop_radius_m 3.5"). Results land in
+# n2m.train flags, e.g. "--view_source simulator --crop_radius_m 3.5"), LAYOUTS (scenarios whose
+# scenes the N2M rollouts take in turn, e.g. "drop pick_drop"; then set ROLLOUTS to a new
+# folder, a collection keeps its parameters), ROLLOUTS (the rollout folder). Results land in
 # artifacts/ (small, committed) and outputs/ (large, ignored). Every command is printed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,7 +29,7 @@ TCMALLOC=/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4
 [ -f "$TCMALLOC" ] && export LD_PRELOAD=$TCMALLOC
 
 DEMO_DIR=outputs/demos/${TASK}_wide
-ROLLOUTS=outputs/n2m_rollouts/${TASK}_v2
+ROLLOUTS=${ROLLOUTS:-outputs/n2m_rollouts/${TASK}_v2}
 POLICY_DIR=artifacts/policies/${TASK}
 CHECKPOINT=artifacts/checkpoints/${TASK}.pt
 DONE=outputs/pipeline/${TASK}  # stage markers (ignored folder)
@@ -65,7 +67,7 @@ fi
 
 if want n2m_collect; then
   run $PY -m n2m_drake.n2m.data.collect --task "$TASK" --policy "$POLICY_DIR/cnn.pt" \
-    --successes "$SUCCESSES" --output_dir "$ROLLOUTS" --workers 2
+    --successes "$SUCCESSES" --output_dir "$ROLLOUTS" --workers 2 ${LAYOUTS:+--layouts $LAYOUTS}
 fi
 
 if want n2m_train && [ ! -f "$DONE.n2m_train.done" ]; then
