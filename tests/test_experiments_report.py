@@ -94,6 +94,17 @@ def test_reposition_table_gives_the_ratio_to_the_oracle_and_modes(tmp_path):
     lines = report.reposition_table(tmp_path)
     assert "| n2m | 8/10 | 0.50–0.95 | 0.80 | [4, 6] |" in lines
     assert "| oracle | 10/10 | 0.70–1.00 | 1.00 | [5, 5] |" in lines
+    _write(
+        tmp_path / "artifacts/reposition/drop_in_pick_drop.json",
+        {
+            "task": "drop",
+            "layout": "pick_drop",
+            "policy": "cnn",
+            "summary": summary,
+            "command": "d",
+        },  # fmt: skip
+    )
+    assert "**drop** in pick_drop's scenes (cnn) — `d`" in report.reposition_table(tmp_path)
 
 
 def test_sequence_table_lists_stage_successes_reference_distance_and_sankey(tmp_path):

@@ -240,7 +240,8 @@ def reposition_table(root: Path) -> list[str]:
     lines = []
     for path in sorted((root / "artifacts" / "reposition").glob("*.json")):
         m = load_json(path)  # views/ holds the training-view comparison's runs
-        lines += [f"**{m['task']}** ({m['policy']}) — `{m.get('command', '')}`", ""]
+        scenes = f" in {m['layout']}'s scenes" if m.get("layout") else ""
+        lines += [f"**{m['task']}**{scenes} ({m['policy']}) — `{m.get('command', '')}`", ""]
         oracle = m["summary"].get("oracle")
         modes = any("mode_counts" in r for r in m["summary"].values())
         lines += [
