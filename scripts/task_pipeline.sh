@@ -29,10 +29,13 @@ TCMALLOC=/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4
 [ -f "$TCMALLOC" ] && export LD_PRELOAD=$TCMALLOC
 
 DEMO_DIR=outputs/demos/${TASK}_wide
+ROLLOUTS_SET=${ROLLOUTS:-}
 ROLLOUTS=${ROLLOUTS:-outputs/n2m_rollouts/${TASK}_v2}
 POLICY_DIR=artifacts/policies/${TASK}
 CHECKPOINT=artifacts/checkpoints/${TASK}.pt
 DONE=outputs/pipeline/${TASK}  # stage markers (ignored folder)
+# Training is marked per rollout folder: a new collection (ROLLOUTS) is trained, not skipped.
+TRAIN_DONE=$DONE.n2m_train${ROLLOUTS_SET:+.$(basename "$ROLLOUTS")}.done
 mkdir -p outputs/pipeline
 
 run() { echo "+ $*" >&2; "$@"; }
@@ -70,11 +73,11 @@ if want n2m_collect; then
     --successes "$SUCCESSES" --output_dir "$ROLLOUTS" --workers 2 ${LAYOUTS:+--layouts $LAYOUTS}
 fi
 
-if want n2m_train && [ ! -f "$DONE.n2m_train.done" ]; then
+if want n2m_train && [ ! -f "$TRAIN_DONE" ]; then
   run $PY -m n2m_drake.n2m.train --task "$TASK" --data "$ROLLOUTS" \
     --items_per_epoch "$N2M_ITEMS" --max_minutes "$N2M_MINUTES" --no_progress \
     --copy_to "$CHECKPOINT" ${PRETRAINED:+--pretrained "$PRETRAINED"} ${N2M_TRAIN_ARGS:-}
-  touch "$DONE.n2m_train.done"
+  touch "$TRAIN_DONE"
 fi
 
 if want n2m_eval; then

@@ -115,3 +115,8 @@ def test_a_layout_that_does_not_run_the_task_is_refused():
         make_task("close_drawer").scenario(0, layout="pick_drop")
     with pytest.raises(ScenarioError, match="does not exist"):
         make_task("drop").scenario(0, layout="no_such_scene")
+
+
+def test_overrides_and_a_layout_together_are_refused():
+    with pytest.raises(ScenarioError, match="cannot be combined"):
+        make_task("drop").scenario(0, "{seed: 2}", layout="pick_drop")

@@ -249,6 +249,9 @@ def run(
     scenes of another scenario that runs the task (`Task.scenario`), e.g. ``pick_drop``."""
     spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(repo_path(policy)))
     check_policy(spec)
+    layout = None if layout == task_name else layout  # the task's own scenes
+    if layout:
+        make_task(task_name).scenario(0, layout=layout)  # a bad layout fails here, clearly
     probe = RepositionTrial(0, task_name, 0, tuple(predictors), spec, checkpoint, mobipi_demos)
     if "n2m" in predictors:
         _predictor(probe, "n2m")  # a bad checkpoint fails here, not in a worker
@@ -271,7 +274,6 @@ def run(
         "checkpoint": checkpoint or shipped_n2m_checkpoint(task_name),
     }
     if layout:
-        make_task(task_name).scenario(0, layout=layout)  # a bad layout fails here, clearly
         params["layout"] = layout
     # The files' contents, not only their paths: a retrained checkpoint or policy at the same
     # path must not resume (and silently keep) trials of the old one.
@@ -313,14 +315,14 @@ def run(
 
     todo = (
         RepositionTrial(
-            i,
-            task_name,
-            seed * 1_000_000 + i,
-            tuple(predictors),
-            spec,
-            checkpoint,
-            mobipi_demos,
-            layout,
+            index=i,
+            task=task_name,
+            seed=seed * 1_000_000 + i,
+            predictors=tuple(predictors),
+            policy=spec,
+            checkpoint=checkpoint,
+            mobipi_demos=mobipi_demos,
+            layout=layout,
         )
         for i in range(trials)
         if i not in rows
@@ -369,7 +371,8 @@ def main(argv=None) -> int:
     )
     parser.add_argument(
         "--layout",
-        help="the scenes of another scenario that runs the task (e.g. pick_drop for pick, drop)",
+        help="the scenes of another scenario that runs the task (e.g. pick_drop for pick, drop); "
+        "Mobi-π's reference observations stay the demonstrations'",
     )
     parser.add_argument("--workers", type=positive_int, default=2, help="processes / in flight")
     parser.add_argument("--backend", choices=BACKENDS, default="local")

@@ -63,9 +63,12 @@ class Task(ABC):
         with it as a stage, e.g. ``pick_drop`` for drop — whose scene (directives and
         randomization) replaces the task's own; the robot, cameras and everything else stay
         the task's. So a model is trained or evaluated in the layouts a sequence uses.
+        ``overrides`` and a layout together are refused (which scene would win is unclear).
         """
         scenario = load_scenario(filename=DIAGRAMS_DIR / f"{self.name}.yaml", data=overrides)
         if layout and layout != self.name:
+            if overrides:
+                raise ScenarioError("scenario overrides and a layout cannot be combined")
             scene = load_scenario(filename=DIAGRAMS_DIR / f"{layout}.yaml")
             if self.name not in stages(scene.task):
                 raise ScenarioError(

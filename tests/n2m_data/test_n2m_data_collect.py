@@ -117,11 +117,9 @@ def test_real_pick_trial_records_scene_and_camera(tmp_path):
 
 
 def test_layouts_take_turns_per_round_of_reference_poses(tmp_path, fake_trials):
-    from n2m_drake.n2m.data.collect import trial_layout
-
     # close_drawer's two sides each meet both layouts: (0, a) (1, a) (0, b) (1, b) ...
-    assert [trial_layout(i, ("a", "b"), 2) for i in range(6)] == list("aabbaa")
-    assert trial_layout(5, (), 2) is None
+    assert [collect_module.trial_layout(i, ("a", "b"), 2) for i in range(6)] == list("aabbaa")
+    assert collect_module.trial_layout(5, (), 2) is None
     collect_module.collect(
         "drop", PolicySpec("expert"), tmp_path, 4, layouts=("drop", "pick_drop"), progress=False
     )

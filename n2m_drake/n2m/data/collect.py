@@ -140,7 +140,8 @@ class CollectTrial:
 
 def trial_layout(index: int, layouts: tuple[str, ...], num_modes: int) -> str | None:
     """Trial `index`'s layout: the layouts take turns per round of the K reference poses, so
-    every (reference pose, layout) pair gets the same share; None for the task's own scene."""
+    every (reference pose, layout) pair gets the same share of the attempts (of the
+    successes, as each layout's yield allows); None for the task's own scene."""
     return layouts[(index // num_modes) % len(layouts)] if layouts else None
 
 

@@ -2,9 +2,9 @@
 
 The paper's viewpoint augmentation re-renders the stitched cloud S from virtual base poses (a
 z-buffer over S: holes, resampling, what S never saw). Here we can do better than any real
-robot could: rebuild the rollout's scene (its seed fixes layout and task state) and capture
-the head camera — RenderEngineVtk, the very sensor N2M sees at run time — at the same kept
-viewpoints. Training on those views (``AugmentConfig.view_source = "simulator"``,
+robot could: rebuild the rollout's scene (its seed and layout fix scene and task state) and
+capture the head camera — RenderEngineVtk, the very sensor N2M sees at run time — at the same
+kept viewpoints. Training on those views (``AugmentConfig.view_source = "simulator"``,
 ``n2m.train --view_source simulator``) measures how much the paper's augmentation costs.
 
 Captures are voxel-filtered in the world frame (``voxel_m``, the inference filter's size; the
