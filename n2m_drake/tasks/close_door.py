@@ -141,6 +141,11 @@ class CloseDoorMonitor(TaskMonitor):
 class CloseDoorTask(Task):
     name = "close_door"
     timeout_s = 12.0
+    #: Pick's spread: ±8 cm in depth, ±12 cm along the front, ±10°. The door opened near its
+    #: widest (1.4 rad) reaches the base's front corner when the base also stands forward and
+    #: turned toward it: 2 of 300 uniform starts (seeds 0–299) start in contact with it; they
+    #: are failed demonstrations (``start_in_collision``), which behaviour cloning skips.
+    demo_spread = (0.08, 0.12, 10.0)
 
     def _bodies(self, station):
         plant = station.plant
