@@ -107,8 +107,6 @@ def _check_task(config: RunConfig) -> None:
 
 def load_pretrained_encoder(model: N2MNet, path: str) -> None:
     """Copy encoder weights saved by `n2m.pretrain` into `model` (configs must match)."""
-    from n2m_drake.n2m.pretrain import load_pretrained
-
     state, encoder_cfg = load_pretrained(path)
     if encoder_cfg != model.encoder.config:
         raise ValueError(
