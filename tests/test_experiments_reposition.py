@@ -116,8 +116,55 @@ def test_a_trial_that_fails_every_attempt_is_a_recorded_failure(tmp_path, monkey
     monkeypatch.setattr(reposition, "run_reposition_trial", lambda t: _row(t.index, oracle=(1, 0)))
     result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=1, output=out)
     assert result["summary"]["oracle"]["successes"] == 3
+    assert "error" not in result["trials"][1] and result["trials"][1]["navigation_pose"]
     with pytest.raises(UserError, match="already holds 3 trials"):  # no silent truncation
         reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out)
+
+
+def _columns(calls):
+    """A fake trial that records which predictors it was asked for."""
+
+    def fake(trial):
+        calls.append((trial.index, trial.predictors))
+        return _row(trial.index, **{name: (True, 0) for name in trial.predictors})
+
+    return fake
+
+
+def test_a_retrained_checkpoint_reruns_its_column_alone(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
+    monkeypatch.setattr(reposition, "_predictor", lambda *a, **k: None)  # no real network
+    checkpoint = tmp_path / "n2m.pt"
+    checkpoint.write_bytes(b"first")
+    out = tmp_path / "r.json"
+    kwargs = {"workers": 1, "output": out, "checkpoint": str(checkpoint)}
+    reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", **kwargs)
+    assert calls == [(0, ("n2m", "oracle")), (1, ("n2m", "oracle"))]
+    first = json.loads(out.read_text())
+    calls.clear()
+    checkpoint.write_bytes(b"retrained")  # same path, other weights
+    result = reposition.run("pick", ["n2m"], 2, 5, "expert", **kwargs)
+    assert calls == [(0, ("n2m",)), (1, ("n2m",))]  # the oracle's column is kept
+    assert result["predictors"] == ["n2m", "oracle"]
+    assert result["params"]["checkpoint_sha256"] != first["params"]["checkpoint_sha256"]
+    assert [t["oracle"] for t in result["trials"]] == [t["oracle"] for t in first["trials"]]
+    calls.clear()
+    reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", **kwargs)
+    assert calls == []  # nothing left to run
+
+
+def test_added_predictors_fill_in_the_finished_trials_and_none_are_dropped(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
+    out = tmp_path / "r.json"
+    reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out)
+    calls.clear()
+    result = reposition.run("pick", ["oracle", "stay"], 3, 5, "expert", workers=1, output=out)
+    assert calls == [(0, ("stay",)), (1, ("stay",)), (2, ("oracle", "stay"))]
+    assert result["summary"]["stay"]["trials"] == result["summary"]["oracle"]["trials"] == 3
+    result = reposition.run("pick", ["stay"], 3, 5, "expert", workers=1, output=out)
+    assert set(result["summary"]) == {"oracle", "stay"}  # asking for fewer keeps the rest
 
 
 def test_mobipi_without_demonstrations_is_a_clear_error(tmp_path):

@@ -19,9 +19,11 @@ Trials run in ``--workers`` local processes, or on a Ray cluster with ``--backen
 (``--ray_address``; without it a local Ray): the same seeds give the same rows on both
 (`n2m_drake.backends`). A trial that raises or whose worker dies is retried once, then
 recorded as failed (``error``; every predictor ``trial_error``). The output JSON is rewritten
-atomically after every trial, and a rerun of the same command resumes, redoing nothing
-finished except failed trials, which run again (other parameters, or fewer ``--trials``
-than the output holds, are an error). ``n2m`` uses
+atomically after every trial, and a rerun resumes, redoing nothing finished except failed
+trials; predictors are columns over the same scenes, so a rerun may add predictors, and one
+whose own inputs changed (a retrained N2M checkpoint) is run again alone, the other columns
+kept (`reposition_resume`; other scenes or policy, or fewer ``--trials`` than the output
+holds, are an error). ``n2m`` uses
 ``--checkpoint`` (default ``artifacts/checkpoints/<task>.pt``); ``mobipi`` scores renders of
 the trial's scene against the first frames of ``--mobipi_demos`` (default
 ``outputs/demos/<task>_wide``, the policy's demonstrations) with the policy's encoder;
@@ -45,6 +47,7 @@ import numpy as np
 
 from n2m_drake.backends import BACKENDS, Backend, TaskFailed, run_tasks
 from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
+from n2m_drake.experiments.reposition_resume import merge_previous, missing_columns
 from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
 from n2m_drake.policies.rollout import (
     StartPose,
@@ -285,15 +288,14 @@ def run(
         params["mobipi_demos"] = demos
         params["mobipi_demos_sha256"] = _digest(repo_path(demos) / "manifest.json")
     rows: dict[int, dict] = {}
+    requested = list(predictors)
     if output is not None and output.is_file() and output.stat().st_size > 0:
         previous = json.loads(output.read_text())
-        if previous.get("params") != params:
-            raise UserError(
-                f"--output: {output} holds a run with {previous.get('params')}, not {params}; "
-                "use the same parameters to resume, or another --output"
-            )
-        # A trial that failed on every attempt (a worker killed, a lost node) is run again.
-        rows = {int(r["trial"]): r for r in previous.get("trials", []) if "error" not in r}
+        rows, predictors, params, notes = merge_previous(
+            previous, params, requested, f"--output: {output}"
+        )
+        for note in notes:
+            print(f"{output}: {note}", file=sys.stderr)
         if rows and max(rows) >= trials:
             raise UserError(
                 f"--output: {output} already holds {max(rows) + 1} trials, more than "
@@ -318,23 +320,27 @@ def run(
             index=i,
             task=task_name,
             seed=seed * 1_000_000 + i,
-            predictors=tuple(predictors),
+            predictors=needed,
             policy=spec,
             checkpoint=checkpoint,
             mobipi_demos=mobipi_demos,
             layout=layout,
         )
         for i in range(trials)
-        if i not in rows
+        if (needed := missing_columns(rows.get(i), requested))
     )
 
     def on_row(trial: RepositionTrial, row: dict | TaskFailed) -> None:
-        if isinstance(row, TaskFailed):
-            row = failed_row(trial, row)
-        rows[trial.index] = row
+        old = rows.get(trial.index, {})
+        if isinstance(row, TaskFailed):  # the columns it was to fill are failures
+            failed = failed_row(trial, row)
+            row = {**failed, "navigation_pose": old.get("navigation_pose")}
+        elif "error" in old:
+            old = {k: v for k, v in old.items() if k not in ("error", "attempts")}
+        rows[trial.index] = {**old, **row}
         if output is not None:
             write_json(output, result())
-        print(json.dumps({k: row[k]["success"] for k in predictors} | {"trial": trial.index}))
+        print(json.dumps({k: row[k]["success"] for k in trial.predictors} | {"trial": trial.index}))
 
     run_tasks(
         run_reposition_trial,
