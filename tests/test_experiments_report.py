@@ -105,6 +105,11 @@ def test_reposition_table_gives_the_ratio_to_the_oracle_and_modes(tmp_path):
         },  # fmt: skip
     )
     assert "**drop** in pick_drop's scenes (cnn) — `d`" in report.reposition_table(tmp_path)
+    _write(
+        tmp_path / "artifacts/reposition/drop_in_pick_drop.json",
+        {"task": "drop", "policy": "cnn", "summary": summary, "commands": ["a", "b"]},
+    )
+    assert "**drop** (cnn) — `a`, then `b`" in report.reposition_table(tmp_path)
 
 
 def test_sequence_table_lists_stage_successes_reference_distance_and_sankey(tmp_path):

@@ -150,17 +150,21 @@ def test_a_retrained_checkpoint_reruns_its_column_alone(tmp_path, monkeypatch):
     assert result["params"]["checkpoint_sha256"] != first["params"]["checkpoint_sha256"]
     assert [t["oracle"] for t in result["trials"]] == [t["oracle"] for t in first["trials"]]
     calls.clear()
-    reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", **kwargs)
+    result = reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", command="c3", **kwargs)
     assert calls == []  # nothing left to run
+    assert result["commands"] == ["c3"]  # the earlier calls gave no command
 
 
 def test_added_predictors_fill_in_the_finished_trials_and_none_are_dropped(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
     out = tmp_path / "r.json"
-    reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out)
+    reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out, command="c1")
     calls.clear()
-    result = reposition.run("pick", ["oracle", "stay"], 3, 5, "expert", workers=1, output=out)
+    result = reposition.run(
+        "pick", ["oracle", "stay"], 3, 5, "expert", workers=1, output=out, command="c2"
+    )
+    assert result["commands"] == ["c1", "c2"]  # the file says how each column was made
     assert calls == [(0, ("stay",)), (1, ("stay",)), (2, ("oracle", "stay"))]
     assert result["summary"]["stay"]["trials"] == result["summary"]["oracle"]["trials"] == 3
     result = reposition.run("pick", ["stay"], 3, 5, "expert", workers=1, output=out)

@@ -241,7 +241,8 @@ def reposition_table(root: Path) -> list[str]:
     for path in sorted((root / "artifacts" / "reposition").glob("*.json")):
         m = load_json(path)  # views/ holds the training-view comparison's runs
         scenes = f" in {m['layout']}'s scenes" if m.get("layout") else ""
-        lines += [f"**{m['task']}**{scenes} ({m['policy']}) — `{m.get('command', '')}`", ""]
+        commands = ", then ".join(f"`{c}`" for c in m.get("commands") or [m.get("command", "")])
+        lines += [f"**{m['task']}**{scenes} ({m['policy']}) — {commands}", ""]
         oracle = m["summary"].get("oracle")
         modes = any("mode_counts" in r for r in m["summary"].values())
         lines += [

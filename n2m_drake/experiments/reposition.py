@@ -289,8 +289,12 @@ def run(
         params["mobipi_demos_sha256"] = _digest(repo_path(demos) / "manifest.json")
     rows: dict[int, dict] = {}
     requested = list(predictors)
+    commands = [command] if command else []
     if output is not None and output.is_file() and output.stat().st_size > 0:
         previous = json.loads(output.read_text())
+        # Every command that wrote columns into the file, oldest first.
+        earlier = previous.get("commands") or [previous.get("command")]
+        commands = [c for c in earlier if c] + [c for c in commands if c not in earlier[-1:]]
         rows, predictors, params, notes = merge_previous(
             previous, params, requested, f"--output: {output}"
         )
@@ -310,6 +314,7 @@ def run(
             **params,
             "params": params,
             "command": command,
+            "commands": commands,
             "summary": summarize(ordered, predictors, num_modes),
             "trials": ordered,
             "wall_time_s": time.perf_counter() - t0,
