@@ -24,7 +24,8 @@ transforms) and the mode-mean errors are measured and the run directory is updat
 
 Budget: ``--max_minutes`` (default 15, design §9). After the first epoch the run measures its
 epoch time and, if the planned epochs would not fit, shortens the plan (and the cosine schedule)
-once so the run still anneals within the budget; the budget is also a hard stop.
+once so the run still anneals within the budget; the budget is also a hard stop, and
+``--resume RUN --max_minutes M`` continues a run it stopped with a new total of M minutes.
 The K of the mixture defaults to the task's number of reference poses (2 for close_drawer).
 """
 
@@ -68,7 +69,13 @@ from n2m_drake.n2m.model import (
     save_checkpoint,
 )
 from n2m_drake.n2m.pretrain import load_pretrained
-from n2m_drake.n2m.train_config import MACHINE_KEY, RunConfig, config_from_args, parse_args
+from n2m_drake.n2m.train_config import (
+    MACHINE_KEY,
+    RunConfig,
+    budget_minutes,
+    config_from_args,
+    parse_args,
+)
 from n2m_drake.runs import flatten_dict, make_run_dir, write_json
 
 CONFIG = "config.json"
@@ -296,6 +303,10 @@ def main(argv: list[str] | None = None) -> Path:
         stored = flatten_dict(stored)
         if stored != flatten_dict(json.loads(json.dumps(config.to_dict()))):
             raise UserError(f"--resume: {run_dir / CONFIG} does not round-trip")
+        if args.max_minutes is not None:  # a new total budget: a run its budget cut continues
+            config = dataclasses.replace(config, max_minutes=budget_minutes(args.max_minutes))
+            machine = json.loads((run_dir / CONFIG).read_text()).get(MACHINE_KEY)
+            write_json(run_dir / CONFIG, config.to_dict() | {MACHINE_KEY: machine})
         resume = True
     else:
         check_output_dir(args.output_dir)

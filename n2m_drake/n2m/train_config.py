@@ -40,6 +40,9 @@ DEBUG = {
 }
 
 
+DEFAULT_MAX_MINUTES = 15.0  # design §9
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     """Everything a training run depends on (stored as ``config.json``).
@@ -72,7 +75,7 @@ class RunConfig:
     val_fraction: float = 0.2
     split_seed: int = 0
     seed: int = 0
-    max_minutes: float | None = 15.0
+    max_minutes: float | None = DEFAULT_MAX_MINUTES
     num_workers: int = 1
     max_rollouts: int | None = None
     max_items_per_epoch: int | None = None
@@ -121,7 +124,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--encoder", default="point_bert", choices=sorted(ENCODER_REGISTRY))
     parser.add_argument("--num_components", type=positive_int, help="K (default: the task's modes)")
     parser.add_argument("--epochs", type=positive_int, default=DEFAULT_EPOCHS)
-    parser.add_argument("--max_minutes", type=float, default=15.0, help="<= 0: no limit")
+    parser.add_argument(
+        "--max_minutes", type=float, default=None,
+        help="training time budget, <= 0: no limit (default 15; with --resume: the run's own, "
+        "or a new total for a run its budget stopped)",
+    )  # fmt: skip
     parser.add_argument("--batch_size", type=positive_int, default=32)
     parser.add_argument("--lr", type=positive_float, default=TrainConfig.lr)
     parser.add_argument("--num_viewpoints", type=positive_int, default=AugmentConfig.num_viewpoints)
@@ -178,6 +185,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def budget_minutes(max_minutes: float | None) -> float | None:
+    """`RunConfig.max_minutes` from ``--max_minutes``: 15 when not given, None (no limit) for
+    <= 0."""
+    if max_minutes is None:
+        return DEFAULT_MAX_MINUTES
+    return max_minutes if max_minutes > 0 else None
+
+
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     k = args.num_components or default_num_components(args.task)
     debug = DEBUG if args.debug else {}
@@ -199,7 +214,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         batch_size=debug.get("batch_size", args.batch_size),
         val_fraction=args.val_fraction,
         seed=args.seed,
-        max_minutes=args.max_minutes if args.max_minutes and args.max_minutes > 0 else None,
+        max_minutes=budget_minutes(args.max_minutes),
         num_workers=debug.get("num_workers", args.num_workers),
         max_rollouts=debug.get("max_rollouts", args.max_rollouts),
         max_items_per_epoch=debug.get("max_items_per_epoch", args.items_per_epoch),

@@ -56,6 +56,12 @@ def test_debug_cli_writes_a_complete_run_dir(tmp_path, rollout_factory):
     best = load_checkpoint(run_dir / "checkpoint_best.pt")
     assert best.extra["task"] == "pick"
     assert best.extra["val_nll"] == pytest.approx(metrics["best_val_nll"])
+    assert config["max_minutes"] == 15.0  # the default budget
+    # A resume may give the run a new total budget (one its budget stopped continues).
+    assert train_module.main(["--resume", str(run_dir), "--max_minutes", "40", "--no_progress"])
+    assert json.loads((run_dir / "config.json").read_text())["max_minutes"] == 40.0
+    train_module.main(["--resume", str(run_dir), "--no_progress"])  # keeps the run's own
+    assert json.loads((run_dir / "config.json").read_text())["max_minutes"] == 40.0
 
 
 def test_task_must_match_the_data(tmp_path, rollout_factory):
