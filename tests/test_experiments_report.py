@@ -181,3 +181,16 @@ def test_task_area_cell_counts_poses_the_expert_solves_and_the_policy_does_not()
     cell = report.task_area_cell(ev([True, False, False, True]), ev([True, True, False, False]))
     assert cell == "2/4 (expert 2/4; 1 expert-only)"
     assert report.task_area_cell(None, None) == "—"
+
+
+def test_bench_table_names_the_cpu_and_the_precision_it_chose():
+    machine = {"cpu_count": 2, "cpu_model": "AMD EPYC", "torch_cpu_capability": "AVX512",
+               "avx512_bf16": True, "amx_tile": False, "precision": "bf16"}  # fmt: skip
+    bench = {"machine": machine, "n2m": {"inference_ms_median": 12.84},
+             "n2m_model": {"train_samples_per_s": 113.7}}  # fmt: skip
+    lines = report.bench_table(bench)
+    assert "2 cores of an AMD EPYC, torch CPU capability AVX512" in lines[0]
+    assert "AVX512-BF16 yes, AMX no: N2M runs in bf16" in lines[0]
+    assert "| N2M inference, head-camera cloud in → free pose out (ms) | 12.8 |" in lines
+    assert "| N2M training step, batch 32 (samples/s) | 114 |" in lines
+    assert not any("fp32" in line for line in lines[1:])  # rows without a value are left out

@@ -38,11 +38,14 @@ BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
 BENCH_ROWS = [
     ("sim", "realtime_rate", "pick scene, arm moving, head camera 10 Hz: sim s per wall s", 2),
+    ("sim", "rollout_realtime_rate", "policy rollout as collection runs it: sim s per wall s", 2),
     ("sim", "build_time_s", "time to build the station diagram (s)", 2),
     ("render", "frame_ms", "head camera 320×240 frame: colour + depth + label (ms)", 1),
     ("render", "stitched_capture_ms", "stitched scene cloud, 4 captures (ms)", 0),
     ("augment", "views300_s", "viewpoint augmentation, 300 views of one scene (s)", 2),
     ("n2m_model", "forward_ms_median", "N2M network forward, batch 1 (ms)", 1),
+    ("n2m_model", "forward_fp32_ms_median", "… the same in fp32 (ms)", 1),
+    ("n2m_model", "train_samples_per_s", "N2M training step, batch 32 (samples/s)", 0),
     ("predictors", "reachability_s_mean", "reachability prediction (s)", 3),
     ("predictors", "mobipi_s_mean", "Mobi-π-style prediction (s)", 1),
     ("n2m", "inference_ms_median", "N2M inference, head-camera cloud in → free pose out (ms)", 1),
@@ -59,10 +62,14 @@ BENCH_ROWS = [
 def bench_table(bench: dict | None) -> list[str]:
     if not bench:
         return ["_No benchmark yet: run `make bench`._"]
+    machine = bench.get("machine", {})
     lines = [
         f"Measured with `python -m n2m_drake.bench --output artifacts/bench.json` "
-        f"({bench.get('machine', {}).get('cpu_count', '?')} CPU cores, "
-        f"{bench.get('machine', {}).get('date', '?')}).",
+        f"({machine.get('cpu_count', '?')} cores of an {machine.get('cpu_model', '?')}, "
+        f"torch CPU capability {machine.get('torch_cpu_capability', '?')}, "
+        f"AVX512-BF16 {'yes' if machine.get('avx512_bf16') else 'no'}, "
+        f"AMX {'yes' if machine.get('amx_tile') else 'no'}: N2M runs in "
+        f"{machine.get('precision', '?')}; {machine.get('date', '?')}).",
         "",
         "| stage | value |",
         "|---|---|",
