@@ -68,15 +68,29 @@ def scene():
 
 
 def write_rollouts(
-    root, num: int, *, fail_every: int = 0, task: str = "synthetic", collect: dict | None = None
+    root,
+    num: int,
+    *,
+    fail_every: int = 0,
+    task: str = "synthetic",
+    collect: dict | None = None,
+    capture_offsets=None,
 ) -> list[Rollout]:
     """`num` synthetic rollouts (labels jittered around the scene's label) and a manifest
-    (of `task`, with the `collect` parameters of `n2m.data.collect`)."""
+    (of `task`, with the `collect` parameters of `n2m.data.collect`); with `capture_offsets`
+    (P, 3), the poses the scene was captured from, relative to the label, in the metadata."""
     writer = RolloutWriter(root, task, "expert", collect=collect)
     rollouts = []
     for i in range(num):
         cloud, camera, target, label = make_scene(seed=i)
         success = not (fail_every and i % fail_every == fail_every - 1)
+        metadata = {
+            "task": task,
+            "reason": None if success else "timeout",
+            "X_WB_reference": label.tolist(),
+        }
+        if capture_offsets is not None:
+            metadata["capture_poses_W"] = (label + np.asarray(capture_offsets)).tolist()
         rollout = Rollout(
             index=i,
             seed=100 + i,
@@ -85,11 +99,7 @@ def write_rollouts(
             cloud=cloud,
             camera=camera,
             p_WTarget=target,
-            metadata={
-                "task": task,
-                "reason": None if success else "timeout",
-                "X_WB_reference": label.tolist(),
-            },
+            metadata=metadata,
         )
         name = f"rollout_{i:05d}.npz"
         save_rollout(root / name, rollout)

@@ -131,7 +131,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )  # fmt: skip
     parser.add_argument("--batch_size", type=positive_int, default=32)
     parser.add_argument("--lr", type=positive_float, default=TrainConfig.lr)
-    parser.add_argument("--num_viewpoints", type=positive_int, default=AugmentConfig.num_viewpoints)
+    parser.add_argument(
+        "--num_viewpoints", type=nonneg_int, default=AugmentConfig.num_viewpoints,
+        help="M candidate viewpoints per rollout; 0: no viewpoint augmentation (the rollout's "
+        "own capture poses)",
+    )  # fmt: skip
     parser.add_argument(
         "--rotation_deg", type=float, default=30.0,
         help="random planar rotation of each sample, ± (the paper: 180; see ROTATION_NOTE)",

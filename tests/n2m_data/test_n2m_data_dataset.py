@@ -183,3 +183,24 @@ def test_epoch_sampler_carries_the_epoch_and_is_seeded():
     sampler.set_epoch(3)
     assert [i for _, i in sampler] != [i for _, i in first]
     assert len(list(EpochSampler(10, None, seed=0))) == 10
+
+
+def test_no_viewpoint_augmentation_uses_the_capture_poses(tmp_path, rollout_factory):
+    offsets = [[-0.4, 0.0, 0.0], [-0.3, 0.2, 0.1], [-0.3, -0.2, -0.1]]
+    rollouts = rollout_factory(tmp_path / "a", 2, capture_offsets=offsets)
+    data = N2MDataset(tmp_path / "a", split="all", config=AugmentConfig(num_viewpoints=0))
+    for rollout, views in zip(rollouts, data.views, strict=True):
+        np.testing.assert_allclose(views.candidates, rollout.metadata["capture_poses_W"])
+    assert 0 < len(data) <= 2 * len(offsets)
+    sample = data[0]
+    label_W = rollouts[int(sample["rollout"])].X_WB
+    np.testing.assert_allclose(
+        se2_compose(sample["X_WF"].numpy(), sample["label"].numpy().astype(np.float64)),
+        label_W,
+        atol=2e-6,
+    )
+    rollout_factory(tmp_path / "b", 1)  # captured at the start pose: no capture poses recorded
+    with pytest.raises(ValueError, match=r"rollout_00000\.npz: num_viewpoints 0"):
+        N2MDataset(tmp_path / "b", split="all", config=AugmentConfig(num_viewpoints=0))
+    with pytest.raises(ValueError, match="num_viewpoints must be >= 0"):
+        AugmentConfig(num_viewpoints=-1)

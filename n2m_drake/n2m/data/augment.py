@@ -53,7 +53,9 @@ class AugmentConfig:
     """Every parameter of the augmentation (design §5 defaults).
 
     Attributes:
-        num_viewpoints: M, candidate viewpoints per raw datum (the kept ones are fewer).
+        num_viewpoints: M, candidate viewpoints per raw datum (the kept ones are fewer);
+            0: no viewpoint augmentation, the candidates are the poses the rollout's scene was
+            captured from (`capture_viewpoints`; the paper's "without augmentation" arm).
         area_half_size_m: candidates lie within ±this of the label pose, in its frame's axes.
         yaw_half_range_deg: candidate yaw = label yaw ± this.
         occupancy_*: the grid of S that footprints are checked against (design §5: 2 cm,
@@ -112,9 +114,12 @@ class AugmentConfig:
             )
         if self.view_source == "simulator" and self.snap_to_pixel_rays:
             raise ValueError("AugmentConfig: snap_to_pixel_rays applies to stitched views only")
-        for name in ("num_viewpoints", "num_points"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"AugmentConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_viewpoints < 0:
+            raise ValueError(
+                f"AugmentConfig.num_viewpoints must be >= 0, got {self.num_viewpoints}"
+            )
+        if self.num_points < 1:
+            raise ValueError(f"AugmentConfig.num_points must be >= 1, got {self.num_points}")
         for name in ("area_half_size_m", "translation_radius_m", "position_noise_m", "color_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -180,6 +185,18 @@ class ViewSet:
     def counts(self) -> dict[str, int]:
         """How many candidates ended in each status."""
         return {n: int(np.sum(self.status == k)) for k, n in enumerate(STATUS_NAMES)}
+
+
+def capture_viewpoints(metadata: dict) -> np.ndarray:
+    """The base poses (P, 3) a rollout's scene cloud was captured from (its metadata's
+    ``capture_poses_W``): the viewpoints of M = 0, no viewpoint augmentation."""
+    poses = metadata.get("capture_poses_W")
+    if not poses:
+        raise ValueError(
+            "num_viewpoints 0 (no viewpoint augmentation) trains on the rollout's own capture "
+            "poses, and this rollout records none (collected with --capture start); use M >= 1"
+        )
+    return np.asarray(poses, dtype=np.float64).reshape(-1, 3)
 
 
 def sample_viewpoints(label_W: np.ndarray, config: AugmentConfig, rng: np.random.Generator):

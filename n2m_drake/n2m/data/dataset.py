@@ -47,6 +47,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from n2m_drake.n2m.data.augment import (
     AugmentConfig,
     ViewSet,
+    capture_viewpoints,
     make_sample,
     sample_viewpoints,
     select_viewpoints,
@@ -239,7 +240,13 @@ class N2MDataset(Dataset):
         if cached is not None:
             return cached
         rng = np.random.default_rng([self.config.seed, rollout.index, VIEW_STREAM])
-        candidates = sample_viewpoints(rollout.X_WB, self.config, rng)
+        if self.config.num_viewpoints == 0:
+            try:
+                candidates = capture_viewpoints(rollout.metadata)
+            except ValueError as e:
+                raise ValueError(f"{path}: {e}") from None
+        else:
+            candidates = sample_viewpoints(rollout.X_WB, self.config, rng)
         renderer = SceneRenderer(rollout.cloud.xyz, rollout.camera, self.config.render)
         views = select_viewpoints(
             renderer,
