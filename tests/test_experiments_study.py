@@ -2,11 +2,14 @@
 failed training recorded (not fatal), and a --quick ablation end to end."""
 
 import json
+import subprocess
+from pathlib import Path
 
 import pytest
 
 from n2m_drake.cli import UserError
 from n2m_drake.experiments import study
+from n2m_drake.n2m.train_config import parse_args as parse_train_args
 
 
 def test_data_efficiency_trains_every_count_with_every_seed():
@@ -53,43 +56,106 @@ def test_aggregation_over_seeds_of_hand_made_runs():
     assert "| reachability (reference) | — | 0.50 | 10 | | | |" in lines
 
 
-def test_a_failed_training_is_recorded_and_the_study_goes_on(tmp_path, rollout_factory,
-                                                             monkeypatch):  # fmt: skip
-    rollout_factory(tmp_path / "data", 3, task="pick")
-    calls = []
-
-    def fake_reposition(task, predictors, trials, seed, policy, **kw):
+def _fake_reposition(calls):
+    def run(task, predictors, trials, seed, policy, **kw):
         calls.append((predictors, kw["output"].name))
         summary = {p: {"success_rate": 1.0, "successes": trials, "trials": trials}
                    for p in predictors}  # fmt: skip
         return {"summary": summary}
 
-    monkeypatch.setattr(study.reposition, "run", fake_reposition)
-    argv = ["--study", "encoder", "--task", "pick", "--data", str(tmp_path / "data"), "--quick",
-            "--train_args", "--batch_size 0", "--output_dir", str(tmp_path / "out")]  # fmt: skip
+    return run
+
+
+def _argv(study_name, data, out, *more):
+    return ["--study", study_name, "--task", "pick", "--data", str(data), "--quick",
+            "--output_dir", str(out), *more]  # fmt: skip
+
+
+def test_a_failed_training_is_recorded_and_the_study_goes_on(tmp_path, rollout_factory,
+                                                             monkeypatch):  # fmt: skip
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    calls = []
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition(calls))
+    missing = tmp_path / "no_such_encoder.pt"
+    argv = _argv("encoder", tmp_path / "data", tmp_path / "out", "--train_args",
+                 f"--pretrained {missing}")  # fmt: skip
     assert study.main(argv) == 0
     result = json.loads((tmp_path / "out" / "results.json").read_text())
     assert [r["train_error"].split(":")[0] for r in result["runs"]] == ["exit 2", "exit 2"]
-    assert "batch_size" in result["runs"][0]["train_error"]
+    assert "no_such_encoder.pt" in result["runs"][0]["train_error"]
     assert calls == [(["oracle", "reachability"], "baselines.json")]  # no N2M without a model
     assert result["aggregate"]["values"]["point_bert"]["train_errors"] == 1
 
 
-def test_quick_ablation_trains_evaluates_and_resumes(tmp_path, rollout_factory):
-    rollout_factory(tmp_path / "data", 4, task="pick")
+def test_an_interrupted_training_resumes_its_run_directory(tmp_path, rollout_factory,
+                                                           monkeypatch):  # fmt: skip
+    rollout_factory(tmp_path / "data", 3, task="pick")
     out = tmp_path / "out"
-    argv = ["--study", "positional", "--task", "pick", "--data", str(tmp_path / "data"),
-            "--quick", "--workers", "1", "--output_dir", str(out)]  # fmt: skip
+    run_dir = out / "train" / "positional_on" / "2026-01-01" / "00-00-00_pick_point_bert_s0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "checkpoint_last.pt").write_bytes(b"")
+    (run_dir / "metrics.json").write_text("{}")
+    commands = []
+
+    def fake_train(cmd, **kw):
+        commands.append(cmd)
+        copy_to = Path(cmd[cmd.index("--copy_to") + 1])
+        copy_to.parent.mkdir(parents=True, exist_ok=True)
+        copy_to.with_suffix(".metrics.json").write_text(json.dumps({"epochs_done": 3}))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(study.subprocess, "run", fake_train)
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    assert study.main(_argv("positional", tmp_path / "data", out)) == 0
+    on, off = commands
+    assert on[on.index("--resume") + 1] == str(run_dir) and "--task" not in on
+    assert "--resume" not in off and off[off.index("--seed") + 1] == "0"
+    assert off[off.index("--copy_to") + 1].endswith("positional_off.pt")
+    assert off[off.index("--rotation_deg") + 1] == "0"
+    assert "--epochs" in off  # --quick: a training of a few steps, explicit flags (not --debug)
+
+
+def test_flags_that_clash_or_changed_are_refused(tmp_path, rollout_factory, monkeypatch):
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    out, data = tmp_path / "out", tmp_path / "data"
+    with pytest.raises(UserError, match="--max_rollouts is set by the study itself"):
+        study.main(_argv("data_efficiency", data, out, "--train_args", "--max_rollouts 3"))
+    with pytest.raises(UserError, match="--train_args"):
+        study.main(_argv("encoder", data, out, "--train_args", "--lr '1e-3"))
+    with pytest.raises(UserError, match="n2m.train refuses"):  # before any work
+        study.main(_argv("encoder", data, out, "--train_args", "--batch_size 0"))
+    assert not out.exists()
+    stamp = out / "checkpoints" / "encoder_point_bert.study.json"
+    stamp.parent.mkdir(parents=True)
+    stamp.write_text(json.dumps({"train_argv": ["--task", "pick", "--lr", "1"]}))
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    with pytest.raises(UserError, match="encoder_point_bert was trained with other flags"):
+        study.main(_argv("encoder", data, out))
+
+
+def test_quick_ablation_trains_evaluates_and_resumes(tmp_path, rollout_factory):
+    offsets = [[-0.4, 0.0, 0.0], [-0.3, 0.2, 0.1], [-0.3, -0.2, -0.1]]
+    rollout_factory(tmp_path / "data", 4, task="pick", capture_offsets=offsets)
+    out = tmp_path / "out"
+    argv = _argv("viewpoints", tmp_path / "data", out, "--workers", "1")
     assert study.main(argv) == 0
     result = json.loads((out / "results.json").read_text())
-    assert [r["value"] for r in result["runs"]] == ["on", "off"]
+    assert [r["value"] for r in result["runs"]] == ["0", "10"]
     for r in result["runs"]:
         assert r["trials"] == study.QUICK_TRIALS and r["epochs"] >= 1
         assert (out / "checkpoints" / f"{r['variant']}.pt").is_file()
+    # The values trained are the ones named: M = 0 (the capture poses) and M = 10.
+    config = json.loads((out / "checkpoints" / "viewpoints_0.config.json").read_text())
+    assert config["augment"]["num_viewpoints"] == 0
     assert set(result["aggregate"]["baselines"]) == {"oracle", "reachability"}
     assert (out / "success.png").stat().st_size > 0 and (out / "table.md").is_file()
     # A rerun trains nothing again: the logs keep one command each.
     before = {p.name: p.stat().st_mtime for p in (out / "checkpoints").glob("*.pt")}
     assert study.main(argv) == 0
     assert before == {p.name: p.stat().st_mtime for p in (out / "checkpoints").glob("*.pt")}
-    assert (out / "train" / "positional_on.log").read_text().count("+ ") == 1
+    assert (out / "train" / "viewpoints_0.log").read_text().count("+ ") == 1
+
+
+def test_train_cli_accepts_no_viewpoint_augmentation():
+    args = parse_train_args(["--task", "pick", "--data", "d", "--num_viewpoints", "0"])
+    assert args.num_viewpoints == 0

@@ -59,6 +59,10 @@ BENCH_ROWS = [
 ]
 
 
+def _yes_no(flag: bool | None) -> str:
+    return "?" if flag is None else ("yes" if flag else "no")
+
+
 def bench_table(bench: dict | None) -> list[str]:
     if not bench:
         return ["_No benchmark yet: run `make bench`._"]
@@ -67,8 +71,8 @@ def bench_table(bench: dict | None) -> list[str]:
         f"Measured with `python -m n2m_drake.bench --output artifacts/bench.json` "
         f"({machine.get('cpu_count', '?')} cores of an {machine.get('cpu_model', '?')}, "
         f"torch CPU capability {machine.get('torch_cpu_capability', '?')}, "
-        f"AVX512-BF16 {'yes' if machine.get('avx512_bf16') else 'no'}, "
-        f"AMX {'yes' if machine.get('amx_tile') else 'no'}: N2M runs in "
+        f"AVX512-BF16 {_yes_no(machine.get('avx512_bf16'))}, "
+        f"AMX {_yes_no(machine.get('amx_tile'))}: N2M runs in "
         f"{machine.get('precision', '?')}; {machine.get('date', '?')}).",
         "",
         "| stage | value |",

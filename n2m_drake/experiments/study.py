@@ -22,13 +22,17 @@ Every variant is trained (``n2m.train``, one subprocess at a time, its log besid
 of ``--train_args`` are shared by all, a variant's own flags come last) and then judged where it
 counts: `experiments.reposition` with N2M alone from the variant's checkpoint, ``--trials``
 unseen scenes (base seed 1000, the same scenes for every variant). The Oracle and Reachability
-run once on those scenes, as the reference lines. Nothing is redone: a finished training (its
+run first on those scenes, as the reference lines. Nothing is redone: a finished training (its
 ``checkpoints/<variant>.metrics.json``) is kept, an interrupted one resumes (``--resume`` of its
-run directory), and the reposition outputs resume trial by trial. A training that fails is
-recorded (``train_error``, the log's last line) and retried by the next run; the study goes
-on. Writes ``results.json`` (atomic), ``table.md`` and ``success.png`` (success per value,
-mean ± std over seeds, Oracle and Reachability as lines). ``--quick``: the first two values,
-one seed, a debug training of seconds (``n2m.train --debug``) and one trial each (CI).
+run directory), and the reposition outputs resume trial by trial; each variant's n2m.train
+flags are stored beside its checkpoint (``<variant>.study.json``), and a rerun with other flags
+(other ``--train_args``, ``--quick`` or not) into the same ``--output_dir`` is refused rather
+than mixed. A training that fails, or runs past twice its time budget + 15 min, is recorded
+(``train_error``, the log's last line) and retried from scratch by the next run; a variant whose
+evaluation fails is recorded (``eval_error``); the study goes on. ``results.json`` (atomic) is
+rewritten after every variant; ``table.md`` and ``success.png`` (success per value, mean ± std
+over seeds, Oracle and Reachability as lines) at the end. ``--quick``: the first two values,
+one seed, a training of a few steps and one trial each (CI).
 """
 
 from __future__ import annotations
@@ -47,12 +51,19 @@ from n2m_drake.backends import BACKENDS
 from n2m_drake.cli import UserError, positive_int, run_main
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.n2m_tables import load_json
+from n2m_drake.n2m.train_config import budget_minutes
+from n2m_drake.n2m.train_config import parse_args as parse_train_args
 from n2m_drake.paths import shipped_policy
 from n2m_drake.runs import write_atomic, write_json
 from n2m_drake.tasks import task_names
 
 QUICK_TRIALS = 1
+# A training of a few steps; the variant's own flags come after these and win.
+QUICK_TRAIN_ARGS = ("--epochs", "2", "--batch_size", "4", "--items_per_epoch", "8",
+                    "--max_val_items", "8", "--num_workers", "0", "--max_minutes", "5")  # fmt: skip
 BASELINES = ("oracle", "reachability")
+# n2m.train flags the study sets itself: not accepted in --train_args.
+RESERVED_FLAGS = {"--task", "--data", "--output_dir", "--copy_to", "--resume", "--debug", "--seed"}
 
 
 @dataclass(frozen=True)
@@ -125,39 +136,82 @@ def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None)
     ]
 
 
+def shared_train_args(text: str, study: str) -> list[str]:
+    """``--train_args`` as a list; a flag the study sets itself (or varies) is refused."""
+    try:
+        argv = shlex.split(text)
+    except ValueError as e:
+        raise UserError(f"--train_args {text!r}: {e}") from None
+    varied = {flag for flags in _studies(None)[study].flags.values() for flag in flags[::2]}
+    clash = sorted({a.split("=", 1)[0] for a in argv} & (RESERVED_FLAGS | varied))
+    if clash:
+        raise UserError(f"--train_args: {', '.join(clash)} is set by the study itself")
+    return argv
+
+
+def train_argv(variant: Variant, args, train_dir: Path) -> list[str]:
+    """The n2m.train flags of a fresh run of `variant` (its own flags last, so they win)."""
+    argv = ["--task", args.task, "--data", str(args.data), "--output_dir", str(train_dir)]
+    if args.quick:
+        argv += QUICK_TRAIN_ARGS
+    return argv + shared_train_args(args.train_args, args.study) + list(variant.train_args)
+
+
+def _timeout_s(argv: list[str]) -> float | None:
+    """Twice the run's time budget + 15 min (None: the run has no budget); flags n2m.train
+    would refuse are a UserError here, before any work."""
+    try:
+        budget = budget_minutes(parse_train_args(argv).max_minutes)
+    except SystemExit:
+        raise UserError(f"n2m.train refuses {shlex.join(argv)} (its message above)") from None
+    return None if budget is None else 60.0 * (2 * budget + 15)
+
+
 def _run_dirs(train_dir: Path) -> list[Path]:
-    """Resumable run directories under a variant's training folder, newest last."""
+    """Resumable run directories (a last checkpoint and its metrics), newest last."""
     runs = [c.parent for c in train_dir.glob("*/*/checkpoint_last.pt")]
+    runs = [r for r in runs if (r / "metrics.json").is_file()]
     return sorted(runs, key=lambda p: p.stat().st_mtime)
 
 
 def train_variant(variant: Variant, args, out_dir: Path) -> dict:
     """Trains (or resumes) one variant; its checkpoint's metrics, or ``{"train_error": …}``."""
     checkpoint = out_dir / "checkpoints" / f"{variant.name}.pt"
-    metrics_path = checkpoint.with_suffix(".metrics.json")
-    metrics = load_json(metrics_path)
+    train_dir = out_dir / "train" / variant.name
+    fresh = train_argv(variant, args, train_dir)
+    stamp = checkpoint.with_suffix(".study.json")
+    stored = load_json(stamp)
+    if stored is not None and stored.get("train_argv") != fresh:
+        raise UserError(
+            f"--output_dir {out_dir}: {variant.name} was trained with other flags "
+            f"({shlex.join(stored.get('train_argv', []))}); use another --output_dir"
+        )
+    metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     if metrics is not None:
         return metrics
-    train_dir = out_dir / "train" / variant.name
-    log = out_dir / "train" / f"{variant.name}.log"
+    write_json(stamp, {"train_argv": fresh})
     runs = _run_dirs(train_dir)
-    cmd = [sys.executable, "-m", "n2m_drake.n2m.train"]
-    if runs:
-        cmd += ["--resume", str(runs[-1])]
-    else:
-        cmd += ["--task", args.task, "--data", str(args.data), "--output_dir", str(train_dir)]
-        cmd += shlex.split(args.train_args) + list(variant.train_args)
-        if args.quick:
-            cmd.append("--debug")
-    cmd += ["--no_progress", "--copy_to", str(checkpoint)]
+    argv = ["--resume", str(runs[-1])] if runs else fresh
+    cmd = [sys.executable, "-m", "n2m_drake.n2m.train", *argv, "--no_progress",
+           "--copy_to", str(checkpoint)]  # fmt: skip
+    log = out_dir / "train" / f"{variant.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     print(f"[study] train {variant.name}: {shlex.join(cmd[1:])}", flush=True)
+    timeout = _timeout_s(fresh)
     with open(log, "a") as f:
         f.write("+ " + shlex.join(cmd) + "\n")
         f.flush()
-        code = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False).returncode
-    metrics = load_json(metrics_path)
+        try:
+            code = subprocess.run(
+                cmd, stdout=f, stderr=subprocess.STDOUT, check=False, timeout=timeout
+            ).returncode
+        except subprocess.TimeoutExpired:
+            f.write(f"timed out after {timeout / 60:.0f} min\n")
+            code = "timeout"
+    metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     if code != 0 or metrics is None:
+        if runs:  # a run that does not resume is set aside: the next study run starts afresh
+            runs[-1].rename(runs[-1].with_name(runs[-1].name + ".failed"))
         lines = [line for line in log.read_text().splitlines() if line.strip()]
         return {"train_error": f"exit {code}: {lines[-1] if lines else 'no output'}"}
     return metrics
@@ -186,7 +240,8 @@ def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
             "runs": len(done),
             "train_errors": sum("train_error" in r for r in group),
             "trials": sum(r["trials"] for r in done),
-            "epochs_mean": _mean_std([r["epochs"] for r in done])[0],
+            "eval_errors": sum("eval_error" in r for r in group),
+            "epochs_mean": _mean_std([r["epochs"] for r in done if r["epochs"] is not None])[0],
             "train_minutes_mean": _mean_std([r["train_minutes"] for r in done])[0],
             "best_val_nll_mean": _mean_std(
                 [r["best_val_nll"] for r in done if r["best_val_nll"] is not None]
@@ -213,7 +268,8 @@ def table(result: dict) -> list[str]:
         else:
             spread = f" ± {v['success_std']:.2f}" if v["success_std"] is not None else ""
             cell = f"{v['success_mean']:.2f}{spread}"
-        errors = f" ({v['train_errors']} failed)" if v["train_errors"] else ""
+        failed = v["train_errors"] + v.get("eval_errors", 0)
+        errors = f" ({failed} failed)" if failed else ""
         nll = "—" if v["best_val_nll_mean"] is None else f"{v['best_val_nll_mean']:.2f}"
         ep = "—" if v["epochs_mean"] is None else f"{v['epochs_mean']:.0f}"
         minutes = "—" if v["train_minutes_mean"] is None else f"{v['train_minutes_mean']:.1f}"
@@ -261,45 +317,47 @@ def plot(result: dict, path: Path) -> None:
     write_atomic(path, png.getvalue())
 
 
+def _evaluate(variant: Variant, metrics: dict, args, policy: str, trials: int, common) -> dict:
+    """The variant's N2M in closed loop; its row (an ``eval_error`` row if that fails)."""
+    row = {"variant": variant.name, "value": variant.value, "seed": variant.seed}
+    if "train_error" in metrics:
+        return row | {"train_error": metrics["train_error"]}
+    checkpoint = args.output_dir / "checkpoints" / f"{variant.name}.pt"
+    try:
+        result = reposition.run(
+            args.task, ["n2m"], trials, reposition.DEFAULT_SEED, policy,
+            checkpoint=str(checkpoint),
+            output=args.output_dir / "reposition" / f"{variant.name}.json", **common,
+        )  # fmt: skip
+    except UserError as e:
+        return row | {"eval_error": str(e)}
+    summary = result["summary"]["n2m"]
+    return row | {
+        "success_rate": summary["success_rate"],
+        "successes": summary["successes"],
+        "trials": summary["trials"],
+        "epochs": metrics.get("epochs_done"),
+        "train_minutes": metrics.get("train_seconds", 0.0) / 60,
+        "best_val_nll": metrics.get("best_val_nll"),
+        "train_rollouts": len(metrics.get("train_rollouts", [])),
+        "val_rollouts": len(metrics.get("val_rollouts", [])),
+    }
+
+
 def run(args, command: str) -> dict:
     trials = QUICK_TRIALS if args.quick else args.trials
     out_dir = args.output_dir
     spec = _studies(args.pretrained)[args.study]
     policy = args.policy or shipped_policy(args.task)
     planned = variants(args.study, args.seeds, args.quick, args.pretrained)
+    for variant in planned:  # every refusal (flags, a changed earlier run) before any work
+        _timeout_s(train_argv(variant, args, out_dir / "train" / variant.name))
     common = {
         "workers": args.workers,
         "command": command,
         "backend": args.backend,
         "ray_address": args.ray_address,
     }
-    rows = []
-    for variant in planned:
-        metrics = train_variant(variant, args, out_dir)
-        row = {"variant": variant.name, "value": variant.value, "seed": variant.seed}
-        if "train_error" in metrics:
-            rows.append(row | {"train_error": metrics["train_error"]})
-            continue
-        checkpoint = out_dir / "checkpoints" / f"{variant.name}.pt"
-        trial_result = reposition.run(
-            args.task, ["n2m"], trials, reposition.DEFAULT_SEED, policy,
-            checkpoint=str(checkpoint),
-            output=out_dir / "reposition" / f"{variant.name}.json", **common,
-        )  # fmt: skip
-        summary = trial_result["summary"]["n2m"]
-        rows.append(
-            row
-            | {
-                "success_rate": summary["success_rate"],
-                "successes": summary["successes"],
-                "trials": summary["trials"],
-                "epochs": metrics.get("epochs_done"),
-                "train_minutes": metrics.get("train_seconds", 0.0) / 60,
-                "best_val_nll": metrics.get("best_val_nll"),
-                "train_rollouts": len(metrics.get("train_rollouts", [])),
-                "val_rollouts": len(metrics.get("val_rollouts", [])),
-            }
-        )
     baselines = reposition.run(
         args.task, list(BASELINES), trials, reposition.DEFAULT_SEED, policy,
         output=out_dir / "reposition" / "baselines.json", **common,
@@ -316,10 +374,14 @@ def run(args, command: str) -> dict:
         "policy": policy,
         "train_args": args.train_args,
         "quick": args.quick,
-        "runs": rows,
-        "aggregate": aggregate(args.study, rows, baselines),
+        "planned": [v.name for v in planned],
+        "runs": [],
     }
-    write_json(out_dir / "results.json", result)
+    for variant in planned:
+        metrics = train_variant(variant, args, out_dir)
+        result["runs"].append(_evaluate(variant, metrics, args, policy, trials, common))
+        result["aggregate"] = aggregate(args.study, result["runs"], baselines)
+        write_json(out_dir / "results.json", result)
     write_atomic(out_dir / "table.md", ("\n".join(table(result)) + "\n").encode())
     plot(result, out_dir / "success.png")
     return result
