@@ -1,0 +1,72 @@
+"""The table and plot of an `experiments.study` result (plain functions of its JSON)."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from n2m_drake.runs import write_atomic
+
+
+def table(result: dict) -> list[str]:
+    agg, factor = result["aggregate"], result["factor"]
+    lines = [
+        f"| {factor} | runs | closed-loop success (mean ± std over seeds) | trials | epochs | "
+        "training (min) | best val NLL |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for value, v in agg["values"].items():
+        if v["success_mean"] is None:
+            cell = "—"
+        else:
+            spread = f" ± {v['success_std']:.2f}" if v["success_std"] is not None else ""
+            cell = f"{v['success_mean']:.2f}{spread}"
+        failed = v["train_errors"] + v.get("eval_errors", 0)
+        errors = f" ({failed} failed)" if failed else ""
+        nll = "—" if v["best_val_nll_mean"] is None else f"{v['best_val_nll_mean']:.2f}"
+        ep = "—" if v["epochs_mean"] is None else f"{v['epochs_mean']:.0f}"
+        minutes = "—" if v["train_minutes_mean"] is None else f"{v['train_minutes_mean']:.1f}"
+        lines.append(
+            f"| {value} | {v['runs']}{errors} | {cell} | {v['trials']} | {ep} | {minutes} | {nll} |"
+        )
+    for name, b in agg["baselines"].items():
+        lines.append(f"| {name} (reference) | — | {b['success_rate']:.2f} | {b['trials']} | | | |")
+    return lines
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agg = result["aggregate"]
+    values = [v for v, e in agg["values"].items() if e["success_mean"] is not None]
+    fig, ax = plt.subplots(figsize=(4.8, 3.2))
+    if result["numeric"]:
+        x = np.array([float(v) for v in values])
+        x_plot = np.where(x > 0, x, 0.5 * x[x > 0].min() if (x > 0).any() else 1.0)
+        ax.set_xscale("log")
+        ax.set_xticks(x_plot, values)
+        ax.minorticks_off()
+    else:
+        x_plot = np.arange(len(values))
+        ax.set_xticks(x_plot, values)
+    means = [agg["values"][v]["success_mean"] for v in values]
+    stds = [agg["values"][v]["success_std"] or 0.0 for v in values]
+    ax.errorbar(x_plot, means, yerr=stds, marker="o", capsize=3, label="N2M")
+    for name, b in agg["baselines"].items():
+        ax.axhline(b["success_rate"], ls="--", lw=1, color={"oracle": "k"}.get(name, "C3"),
+                   label=name)  # fmt: skip
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel(result["factor"])
+    ax.set_ylabel("closed-loop success")
+    ax.set_title(f"{result['task']}: {result['study']}, {result['trials']} trials per run")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=120)
+    plt.close(fig)
+    write_atomic(path, png.getvalue())
