@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import io
 import json
 import os
 import tempfile
@@ -44,6 +45,13 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_png(path: str | Path, figure, dpi: int = 120) -> None:
+    """Saves a matplotlib figure as PNG, atomically (`write_atomic`)."""
+    png = io.BytesIO()
+    figure.savefig(png, format="png", dpi=dpi)
+    write_atomic(path, png.getvalue())
 
 
 def write_json(path: str | Path, obj) -> None:

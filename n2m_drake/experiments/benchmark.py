@@ -24,7 +24,6 @@ the rule a person would apply. Writes ``results.json`` (atomic), ``table.md`` an
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 from pathlib import Path
 
@@ -35,7 +34,7 @@ from n2m_drake.cli import UserError, positive_int, run_main
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.n2m_tables import benchmark_result_table, load_json
 from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
-from n2m_drake.runs import write_atomic, write_json
+from n2m_drake.runs import write_atomic, write_json, write_png
 from n2m_drake.tasks import task_names
 
 QUICK_SEEDS, QUICK_TRIALS = 2, 2
@@ -53,7 +52,7 @@ def policy_label(policy: str) -> str:
     return Path(policy).stem if policy.endswith(".pt") else policy
 
 
-def _mean_std(values) -> tuple[float | None, float | None]:
+def mean_std(values) -> tuple[float | None, float | None]:
     """Mean and sample standard deviation; the spread of a single value is None, not 0."""
     values = [float(v) for v in values]
     if not values:
@@ -77,8 +76,8 @@ def aggregate(runs: dict[str, list[dict]], predictors) -> dict:
                 for t in r["trials"]
                 if t[name].get("predict_s") is not None
             ]
-            mean, std = _mean_std(rates)
-            t_mean, t_std = _mean_std(times)
+            mean, std = mean_std(rates)
+            t_mean, t_std = mean_std(times)
             out[policy][name] = {
                 "success_rate_per_seed": rates,
                 "success_mean": mean,
@@ -137,10 +136,8 @@ def plot(result: dict, path: Path) -> None:
     ax.set_title(f"{result['task']}: {result['seeds']} seeds × {result['trials']} trials")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=120)
+    write_png(path, fig)
     plt.close(fig)
-    write_atomic(path, png.getvalue())
 
 
 def run(args, command: str) -> dict:

@@ -44,11 +44,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from n2m_drake.backends import BACKENDS
 from n2m_drake.cli import UserError, positive_int, run_main
 from n2m_drake.experiments import reposition
+from n2m_drake.experiments.benchmark import mean_std
 from n2m_drake.experiments.n2m_tables import load_json
 from n2m_drake.experiments.study_report import plot, table
 from n2m_drake.n2m.train_config import budget_minutes
@@ -217,12 +216,6 @@ def train_variant(variant: Variant, args, out_dir: Path) -> dict:
     return metrics
 
 
-def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
-    if not values:
-        return None, None
-    return float(np.mean(values)), (float(np.std(values, ddof=1)) if len(values) > 1 else None)
-
-
 def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
     """Per value: the closed-loop success rate of each seed's run, mean ± std over seeds, the
     training epochs / minutes / best validation NLL means; the baselines' rates."""
@@ -232,7 +225,7 @@ def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
     values = {}
     for value, group in by_value.items():
         done = [r for r in group if r.get("success_rate") is not None]
-        mean, std = _mean_std([r["success_rate"] for r in done])
+        mean, std = mean_std([r["success_rate"] for r in done])
         values[value] = {
             "success_rate_per_seed": [r["success_rate"] for r in done],
             "success_mean": mean,
@@ -241,9 +234,9 @@ def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
             "train_errors": sum("train_error" in r for r in group),
             "trials": sum(r["trials"] for r in done),
             "eval_errors": sum("eval_error" in r for r in group),
-            "epochs_mean": _mean_std([r["epochs"] for r in done if r["epochs"] is not None])[0],
-            "train_minutes_mean": _mean_std([r["train_minutes"] for r in done])[0],
-            "best_val_nll_mean": _mean_std(
+            "epochs_mean": mean_std([r["epochs"] for r in done if r["epochs"] is not None])[0],
+            "train_minutes_mean": mean_std([r["train_minutes"] for r in done])[0],
+            "best_val_nll_mean": mean_std(
                 [r["best_val_nll"] for r in done if r["best_val_nll"] is not None]
             )[0],
         }

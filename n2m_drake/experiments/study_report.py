@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
-from n2m_drake.runs import write_atomic
+from n2m_drake.runs import write_png
 
 
 def table(result: dict) -> list[str]:
@@ -66,7 +65,5 @@ def plot(result: dict, path: Path) -> None:
     ax.set_title(f"{result['task']}: {result['study']}, {result['trials']} trials per run")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=120)
+    write_png(path, fig)
     plt.close(fig)
-    write_atomic(path, png.getvalue())
