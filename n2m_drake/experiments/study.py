@@ -41,6 +41,7 @@ import argparse
 import shlex
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -210,7 +211,7 @@ def train_variant(variant: Variant, args, out_dir: Path) -> dict:
     metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     if code != 0 or metrics is None:
         if runs:  # a run that does not resume is set aside: the next study run starts afresh
-            runs[-1].rename(runs[-1].with_name(runs[-1].name + ".failed"))
+            runs[-1].rename(runs[-1].with_name(f"{runs[-1].name}.failed-{time.time_ns()}"))
         lines = [line for line in log.read_text().splitlines() if line.strip()]
         return {"train_error": f"exit {code}: {lines[-1] if lines else 'no output'}"}
     return metrics
