@@ -140,7 +140,9 @@ def test_view_source_table_sets_the_simulator_views_beside_the_shipped_ones(tmp_
         tmp_path, "views/pick_simulator", {**real, "task": "pick", "n2m_dist_label_m_median": 0.15}
     )
     ckpt = tmp_path / "artifacts/checkpoints"
-    _write(ckpt / "pick.config.json", {"augment": {"view_source": "stitched"}})
+    rollouts = "outputs/n2m_rollouts/pick_v3"
+    shipped_config = {"data": rollouts, "augment": {"view_source": "stitched"}}
+    _write(ckpt / "pick.config.json", shipped_config)
     _write(ckpt / "views/pick_simulator.config.json",
            {"augment": {"view_source": "simulator", "crop_radius_m": 3.5,
                         "crop_min_height_m": 0.03}})  # fmt: skip
@@ -151,6 +153,7 @@ def test_view_source_table_sets_the_simulator_views_beside_the_shipped_ones(tmp_
     lines = report.view_source_table(tmp_path)
     shipped = next(line for line in lines if "| stitched (shipped) | off |" in line)
     assert "0.200 m, 9.0° (0.140 m)" in shipped and "| 27/50 (0.54 × oracle) |" in shipped
+    assert shipped.startswith("| pick | pick_v3 | stitched")
     sim = next(line for line in lines if "| simulator | 3.5 m, above 0.03 m |" in line)
     # The single-predictor run takes the oracle of the task's full comparison.
     assert "0.150 m" in sim and "| 18/20 (0.90 × oracle) |" in sim  # rates, 20 vs 50 trials

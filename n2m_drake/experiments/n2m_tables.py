@@ -196,7 +196,8 @@ def view_source_table(root: Path) -> list[str]:
             else "off"
         )
         rows.append(
-            f"| {e['task']} | {augment.get('view_source', 'stitched')}{shipped} | {crop} | "
+            f"| {e['task']} | {Path(config['data']).name if config.get('data') else '—'} | "
+            f"{augment.get('view_source', 'stitched')}{shipped} | {crop} | "
             f"{train['epochs_done']} ({train['train_seconds'] / 60:.0f} min) | "
             f"{e['nll_mean']:.2f} | {e['n2m_dist_label_m_median']:.3f} m, "
             f"{e['n2m_yaw_to_label_deg_median']:.1f}° "
@@ -210,7 +211,9 @@ def view_source_table(root: Path) -> list[str]:
     if not any("views" in line for line in commands):
         return ["_No training-view comparison yet._"]
     return [
-        "The same rollouts, split and encoder initialisation; the training views differ — S",
+        "Rows of a task on the same rollouts (`rollouts`, the folder under",
+        "`outputs/n2m_rollouts/`) share the split and encoder initialisation; the training",
+        "views differ — S",
         "re-rendered at the kept viewpoints (`stitched`, the paper's augmentation) or the",
         "simulator's head camera captured there (`simulator`, `n2m.train --view_source",
         "simulator`: what the robot would really see, the upper bound) — and so does the",
@@ -218,12 +221,13 @@ def view_source_table(root: Path) -> list[str]:
         "cap. Evaluated on real captures at navigation poses of held-out scenes; closed loop: the",
         "policy from the predicted pose in unseen scenes (`experiments.reposition`; a run of N2M",
         "alone is compared with the oracle's success rate in the task's full comparison). The",
-        "uncropped checkpoint was shipped before; its files moved to `views/` as they were.",
+        "uncropped checkpoint and the cropped `pick_v2` one were shipped before; their files",
+        "moved to `views/` as they were.",
         "",
-        "| task | training views | workspace crop | epochs (time) | NLL (real) | N2M → own label "
-        "(reference → label) | real vs re-rendered prediction | capture shift 0.3 m → moves | "
-        "closed loop |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| task | rollouts | training views | workspace crop | epochs (time) | NLL (real) | "
+        "N2M → own label (reference → label) | real vs re-rendered prediction | "
+        "capture shift 0.3 m → moves | closed loop |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         *commands,
