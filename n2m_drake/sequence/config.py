@@ -56,6 +56,11 @@ class SequenceConfig:
         replan_period_s: see ``replan_on_change``.
         change_points: see ``replan_on_change``.
         change_margin_m: see ``replan_on_change``.
+        repredict_m: after REPOSITION, capture and predict once more from the pose reached;
+            when that prediction lies farther than this (planar m) from the pose the base
+            stands at, plan and drive there before MANIPULATE, else manipulate from here (a
+            prediction from close up can be worse than one from the navigation pose, and
+            the reverse; 0: off, one prediction per stage).
         arm_return_rate_radps: joint speed at which the arm goes back to its home
             configuration between stages (before the base moves).
         held_object_radius_m: head-camera points within this distance of the gripper are the
@@ -74,6 +79,7 @@ class SequenceConfig:
     replan_period_s: float = 0.5
     change_points: int = 50
     change_margin_m: float = 0.05
+    repredict_m: float = 0.0
     arm_return_rate_radps: float = 0.8
     held_object_radius_m: float = 0.2
     period_s: float = 0.1

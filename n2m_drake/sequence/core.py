@@ -58,6 +58,8 @@ class StageRecord:
     base_error_m: float | None = None
     plans: list = field(default_factory=list)
     predictions: int = 0
+    repredicted_pose: list | None = None
+    moved_again: bool = False
     replans: int = 0
     base_motion_checks: int = 0
     base_motion_contacts: int = 0
@@ -121,6 +123,7 @@ class SequenceState:
     view: DepthView | None = None
     view_points: np.ndarray | None = None
     last_view_t: float = 0.0
+    repredicted: bool = False  # this stage's second prediction (`repredict_m`) is asked for
 
 
 def capture_view(station, root_context) -> tuple[PointCloudXYZRGB, DepthView]:

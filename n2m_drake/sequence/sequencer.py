@@ -355,6 +355,15 @@ class Sequencer(LeafSystem):
         prediction = self._prediction_in[k].Eval(context)
         rec.wall_s["predict"] = rec.wall_s.get("predict", 0.0) + time.perf_counter() - wall
         rec.predictions += 1
+        if seq.repredicted and rec.repredicted_pose is None:
+            # The second look (`repredict_m`): move again only for a pose clearly elsewhere.
+            if prediction.X_WB is None:
+                return Mode.MANIPULATE, k
+            rec.repredicted_pose = [float(v) for v in prediction.X_WB]
+            gap = np.hypot(*(np.asarray(prediction.X_WB)[:2] - self._base_pose()[:2]))
+            if gap <= self.config.repredict_m:
+                return Mode.MANIPULATE, k
+            rec.moved_again = True
         if prediction.X_WB is None:
             return self._fail(seq, k, Mode.PREDICT, "no_collision_free_pose")
         rec.predicted_pose = [float(v) for v in prediction.X_WB]
@@ -386,6 +395,9 @@ class Sequencer(LeafSystem):
             return Mode.REPOSITION, k
         pose = self._base_pose()
         rec.base_error_m = float(np.hypot(*(pose[:2] - seq.target_pose[:2])))
+        if cfg.repredict_m > 0 and not seq.repredicted:
+            seq.repredicted = True
+            return Mode.PERCEIVE, k
         return Mode.MANIPULATE, k
 
     def _manipulate(self, context, seq, k, t, dt):
@@ -406,5 +418,6 @@ class Sequencer(LeafSystem):
             return self._fail(seq, k, Mode.MANIPULATE, status.reason or "failed")
         rec.outcome = "success"
         if k + 1 < len(self.stages):
+            seq.repredicted = False
             return Mode.NAVIGATE, k + 1
         return Mode.DONE, k

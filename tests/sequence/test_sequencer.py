@@ -167,3 +167,43 @@ def test_replan_on_change_predicts_again_when_the_box_moves():
     assert modes[-1] == Mode.DONE and moved
     assert record["replans"] == len(predictor.calls) - 1 >= 1
     assert np.linalg.norm(predictor.calls[-1][:2] - predictor.calls[0][:2]) > 0.2
+
+
+def _second_look(offset_m):
+    """The reference pose first, then (the second look) `offset_m` behind it."""
+    calls = []
+
+    def pose_fn(obs):
+        x, y, theta = obs.X_WRef_cheat[0]
+        back = offset_m if calls else 0.0
+        calls.append(back)
+        return [x - back * np.cos(theta), y - back * np.sin(theta), theta]
+
+    return pose_fn
+
+
+def test_a_far_second_prediction_moves_the_base_again():
+    modes, record, predictor, policy, sequence, context = run(
+        _second_look(0.3), overrides=", repredict_m: 0.15"
+    )
+    assert modes == [*REACHED[:4], Mode.PERCEIVE, Mode.PREDICT, Mode.REPOSITION, Mode.MANIPULATE,
+                     Mode.DONE]  # fmt: skip
+    assert record["outcome"] == "success" and record["moved_again"]
+    assert len(predictor.calls) == record["predictions"] == 2
+    assert [p["mode"] for p in record["plans"]] == ["navigate", "reposition", "reposition"]
+    pose = sequence.station.base_pose(context)
+    np.testing.assert_allclose(pose[:2], record["repredicted_pose"][:2], atol=0.02)
+    assert record["predicted_pose"] == record["repredicted_pose"] and policy.steps >= 2
+
+
+def test_a_near_second_prediction_keeps_the_base_where_it_stands():
+    modes, record, _, policy, sequence, context = run(
+        _second_look(0.05), overrides=", repredict_m: 0.15"
+    )
+    assert modes == [*REACHED[:4], Mode.PERCEIVE, Mode.PREDICT, Mode.MANIPULATE, Mode.DONE]
+    assert not record["moved_again"] and record["predictions"] == 2
+    assert [p["mode"] for p in record["plans"]] == ["navigate", "reposition"]
+    pose = sequence.station.base_pose(context)
+    np.testing.assert_allclose(pose[:2], record["predicted_pose"][:2], atol=0.02)
+    assert np.hypot(*np.subtract(record["repredicted_pose"][:2], pose[:2])) > 0.03
+    assert policy.steps >= 2
