@@ -3,7 +3,9 @@
 Per stage: NAVIGATE (plan to a navigation end pose drawn in the stage's task area with the
 target in view, drive there) → PERCEIVE (the head camera's view joins the map) → PREDICT (the
 stage's predictor system) → REPOSITION (plan and drive to the predicted pose; with
-``replan_on_change`` re-predict when the scene changes) → MANIPULATE (the stage's policy until
+``replan_on_change`` re-predict when the scene changes; with ``repredict_m`` PERCEIVE and
+PREDICT once more from the pose reached, and drive again if that lands elsewhere) →
+MANIPULATE (the stage's policy until
 the task's monitor reports success or failure, or its timeout) → the next stage, DONE or
 FAILED. Every failure is recorded as an outcome with a reason, never raised.
 
