@@ -143,13 +143,14 @@ def _run_and_signal(module_argv, out, signum, *, wait_for_a_trial: bool) -> list
     return entries
 
 
-def _resume_redoes_nothing_finished(module_argv, out, finished: list[dict]) -> None:
-    """Resumes in one process with a budget of 2 trials in all: it runs what is missing."""
+def _resume_redoes_nothing_finished(module_argv, out, finished: list[dict], total: int = 2) -> None:
+    """Resumes in one process with a budget of `total` trials in all: it runs what is
+    missing."""
     before = _file_stats(out, finished)
     command = [sys.executable, "-m", *module_argv, "--output_dir", str(out), "--workers", "1"]
     subprocess.run(command, cwd=REPO_ROOT, check=True, timeout=300, capture_output=True)
     after = _entries(out)
-    assert len(after) == 2  # the budget of 2 trials is complete
+    assert len(after) == total  # the budget is complete
     by_index = {e["index"]: e for e in after}
     assert all(by_index[e["index"]] == e for e in finished)
     assert {f: s for f, s in _file_stats(out, after).items() if f in before} == before
@@ -157,9 +158,11 @@ def _resume_redoes_nothing_finished(module_argv, out, finished: list[dict]) -> N
 
 def test_sigterm_to_collect_demos_keeps_a_finished_trial_and_resume_redoes_none(tmp_path):
     out = tmp_path / "demos"
-    finished = _run_and_signal([*DEMOS, "--num", "2"], out, signal.SIGTERM, wait_for_a_trial=True)
-    assert finished and all(e["file"] for e in finished)
-    _resume_redoes_nothing_finished([*DEMOS, "--num", "2"], out, finished)
+    # Four demos on two workers: when the first is written, work is still in flight (with
+    # two, both could finish before the signal lands and the run exit 0).
+    finished = _run_and_signal([*DEMOS, "--num", "4"], out, signal.SIGTERM, wait_for_a_trial=True)
+    assert finished and all(e["file"] for e in finished) and len(finished) < 4
+    _resume_redoes_nothing_finished([*DEMOS, "--num", "4"], out, finished, total=4)
 
 
 def test_sigterm_to_n2m_collect_stops_busy_workers_and_resume_redoes_none(
