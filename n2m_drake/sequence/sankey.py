@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402 (after the backend choice)
 import numpy as np  # noqa: E402
 
 from n2m_drake.cli import UserError, run_main  # noqa: E402
+from n2m_drake.runs import write_png  # noqa: E402
 
 SUCCESS_COLOR = "#4c9a2a"
 FAIL_COLORS = {
@@ -102,7 +103,7 @@ def plot_sankey(trials: list[dict], path, title: str = "") -> None:
     ax.axis("off")
     ax.set_title(title or f"stage outcomes over {len(trials)} trials", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_png(path, fig)
     plt.close(fig)
 
 
