@@ -66,7 +66,7 @@ from pydrake.systems.sensors import RgbdSensor
 from n2m_drake.control.arm import ArmController
 from n2m_drake.control.base import BaseController
 from n2m_drake.models import make_parser
-from n2m_drake.perception.camera import CameraIntrinsics
+from n2m_drake.perception.camera import CameraIntrinsics, target_visibility
 from n2m_drake.perception.cameras import add_rgbd_sensor, robot_render_labels
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
@@ -99,6 +99,7 @@ class Station:
     point_cloud_system: PointCloudSystem
     intrinsics: CameraIntrinsics
     X_BC: RigidTransform  # depth camera in the camera body frame
+    depth_range_m: tuple[float, float] = (0.1, 6.0)  # the head camera's (near, far)
     scene_offsets: dict[str, list[float]] = field(default_factory=dict)
     meshcat: Meshcat | None = None
     visualizer: MeshcatVisualizer | None = None
@@ -152,6 +153,18 @@ class Station:
             rgba=self.camera.color_image_output_port().Eval(sensor_context),
             label=self.camera.label_image_output_port().Eval(sensor_context),
             X_WB=self.camera.body_pose_in_world_output_port().Eval(sensor_context),
+        )
+
+    def target_visibility(self, root_context: Context, p_WTarget) -> str | None:
+        """Renders the head camera's depth now: None when it sees `p_WTarget`, else why not
+        (`perception.camera.target_visibility`: out of the image, out of range, or hidden by
+        the scene or the robot's own body — the rule the training viewpoints pass)."""
+        sensor_context = self.camera.GetMyContextFromRoot(root_context)
+        depth = self.camera.depth_image_32F_output_port().Eval(sensor_context)
+        X_WB = self.camera.body_pose_in_world_output_port().Eval(sensor_context)
+        X_CW = (X_WB @ self.X_BC).inverse().GetAsMatrix4()
+        return target_visibility(
+            np.array(depth.data)[..., 0], X_CW, self.intrinsics, p_WTarget, self.depth_range_m
         )
 
     def capture_stitched_cloud(self, root_context: Context) -> PointCloudXYZRGB:
@@ -411,6 +424,10 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
         point_cloud_system=cloud_system,
         intrinsics=intrinsics,
         X_BC=X_BC,
+        depth_range_m=(
+            depth_camera.depth_range().min_depth(),
+            depth_camera.depth_range().max_depth(),
+        ),
         scene_offsets=offsets,
         meshcat=meshcat,
         visualizer=visualizer,

@@ -7,13 +7,13 @@
 Trial i (seed ``seed * 1_000_000 + i``; the default ``--seed 1000`` keeps these scenes apart
 from every collection, which use base seeds 0–999) builds the task's randomized scene with the
 task state of that seed (drawer/door openings, the box in the hand for drop), stands the base
-at a navigation end pose (a seeded task-area draw around reference pose i mod K, the target in
-view, the robot free: `policies.rollout.task_area_poses`; close_drawer alternates its two
-sides), captures the head camera's cloud there — the real view, what the sequence's predictor
-reads — asks each predictor for a base pose, and rolls the task's policy out from that pose in
-the same scene. The base is placed at the predicted pose directly: planning is the sequencer's
-part. A trial whose predictor finds no collision-free pose is a recorded failure
-(``no_pose``), not an error.
+at a navigation end pose (a seeded task-area draw around reference pose i mod K, the robot
+free and the target seen by the head camera: `policies.rollout.task_area_poses`; close_drawer
+alternates its two sides), captures the head camera's cloud there — the real view, what the
+sequence's predictor reads — asks each predictor for a base pose, and rolls the task's policy
+out from that pose in the same scene. The base is placed at the predicted pose directly:
+planning is the sequencer's part. A trial whose predictor finds no collision-free pose is a
+recorded failure (``no_pose``), not an error.
 
 Trials run in ``--workers`` local processes, or on a Ray cluster with ``--backend ray``
 (``--ray_address``; without it a local Ray): the same seeds give the same rows on both
@@ -50,6 +50,7 @@ from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.experiments.reposition_resume import merge_previous, missing_columns
 from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
 from n2m_drake.policies.rollout import (
+    NAVIGATION_RULE,
     StartPose,
     build_rollout,
     place_robot,
@@ -275,6 +276,7 @@ def run(
         "predictors": list(predictors),
         "seed": seed,
         "checkpoint": checkpoint or shipped_n2m_checkpoint(task_name),
+        "navigation": NAVIGATION_RULE,
     }
     if layout:
         params["layout"] = layout

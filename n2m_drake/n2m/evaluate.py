@@ -7,11 +7,12 @@ For every held-out successful rollout (the validation split stored next to the c
 ``<checkpoint>.metrics.json`` by ``n2m.train --copy_to``, or ``--rollouts all``) the rollout's
 own scene is rebuilt (its seed fixes the layout and the task state) and the robot stands at
 ``--views`` seeded navigation end poses (task area around the reference of the label's mode,
-target in view, robot free: `policies.rollout.task_area_poses`). At each, the **real head-camera
-capture** goes through the full inference pipeline (`N2MInference`: filter → network →
-candidates → footprint), exactly what the predictor does in the sequence. Beside it, labelled
-``rendered_*``, the same pose's view re-rendered from the stitched cloud S (the training
-input), and their discrepancy ``render_gap_*`` (the augmentation's domain gap). Reported:
+robot free, the target seen by the head camera: `policies.rollout.task_area_poses`). At each,
+the **real head-camera capture** goes through the full inference pipeline (`N2MInference`:
+filter → network → candidates → footprint), exactly what the predictor does in the sequence.
+Beside it, labelled ``rendered_*``, the same pose's view re-rendered from the stitched cloud S
+(the training input), and their discrepancy ``render_gap_*`` (the augmentation's domain gap).
+Reported:
 
 - ``nll``: −log p of the rollout's own successful start pose under the predicted mixture;
 - ``n2m_dist_nearest_success_m`` / ``_yaw_to_nearest_success_deg``: from the chosen pose to the
@@ -22,7 +23,8 @@ input), and their discrepancy ``render_gap_*`` (the augmentation's domain gap). 
   for the task's reference pose (``reference_*``, the demonstrations' pose of the label's mode);
 - ``capture_shift_prediction_m_median``: how far the predicted world pose moves when the same
   scene is captured 0.3 m to either side of the first navigation pose (the capture-pose leak
-  check: a model that reads where the cloud was taken from moves with it);
+  check: a model that reads where the cloud was taken from moves with it; sides the robot
+  cannot stand at or does not see the target from are left out);
 - ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight),
   the modes chosen (``chosen_mode_counts``, nearest reference) and, for K ≥ 2, the distance
   between the two heaviest modes.
@@ -194,12 +196,17 @@ def evaluate(
             row["inference_ms"] = real.timing_ms["total"]
             rows.append(row)
         # The capture-pose check: the same scene captured 0.3 m to either side of the first
-        # navigation pose should give (nearly) the same world pose.
+        # navigation pose should give (nearly) the same world pose (a side the robot cannot
+        # stand at, or from which the camera does not see the target, is left out).
         nav, base = navs[0], first_real
+        p_WTarget = task.target_position(station, context)
         for side in (-1.0, 1.0):
             moved = offset_pose(nav, 0.0, side * SHIFT_M)
             place_robot(task, station, context, moved, rollout.seed)
-            if start_in_collision(station, context) is not None:
+            if (
+                start_in_collision(station, context) is not None
+                or station.target_visibility(context, p_WTarget) is not None
+            ):
                 continue
             shifted = inference.predict(station.capture_cloud(context), moved)
             shifts.append(_gap(shifted.X_WB, base.X_WB)[0])

@@ -74,3 +74,51 @@ class CameraIntrinsics:
     def fov_y_rad(self) -> float:
         """Full vertical field of view (radians)."""
         return 2.0 * math.atan2(self.height, 2.0 * self.fy)
+
+
+#: How much nearer than the target the z-buffer around its pixel may be before the target
+#: counts as hidden: the training views' rule (`n2m.data.augment.AugmentConfig`,
+#: ``occlusion_tolerance_m``; an object's own near face is within ~8 cm of its centre).
+TARGET_OCCLUSION_TOLERANCE_M = 0.10
+
+
+def target_visibility(
+    depth_m: np.ndarray,
+    X_CW: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    p_WTarget,
+    depth_range_m: tuple[float, float],
+    occlusion_tolerance_m: float = TARGET_OCCLUSION_TOLERANCE_M,
+) -> str | None:
+    """Whether a depth camera sees a world point: None when it does, else why not.
+
+    The rule the training viewpoints pass (`n2m.data.augment.select_viewpoints`) applied to a
+    real depth image: the point must project inside the image (``"out_of_image"``) within the
+    sensor's depth range (``"out_of_range"``), and the z-buffer's minimum over the 3×3 pixels
+    around its pixel must not be nearer than the point by more than `occlusion_tolerance_m`
+    (``"occluded"``: by the scene or by the robot's own body, which the depth image holds;
+    Drake writes 0 for a surface nearer than the range, which counts as occluding).
+
+    Args:
+        depth_m: (H, W) z-depth image in metres (Drake's ImageDepth32F: +inf beyond range).
+        X_CW: 4×4 pose of the world in the camera frame C (+z forward, +x right, +y down).
+        intrinsics: the camera's pinhole intrinsics (H × W must match `depth_m`).
+        p_WTarget: (3,) the world point.
+        depth_range_m: (near, far) of the sensor.
+    """
+    depth = np.asarray(depth_m, dtype=np.float64).reshape(intrinsics.height, intrinsics.width)
+    X_CW = np.asarray(X_CW, dtype=np.float64)
+    p_C = X_CW[:3, :3] @ np.asarray(p_WTarget, dtype=np.float64) + X_CW[:3, 3]
+    z = p_C[2]
+    if z <= 0:
+        return "out_of_image"
+    u = math.floor(intrinsics.fx * p_C[0] / z + intrinsics.cx)
+    v = math.floor(intrinsics.fy * p_C[1] / z + intrinsics.cy)
+    if not (0 <= u < intrinsics.width and 0 <= v < intrinsics.height):
+        return "out_of_image"
+    if not depth_range_m[0] <= z <= depth_range_m[1]:
+        return "out_of_range"
+    window = depth[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2]
+    if float(np.min(window)) < z - occlusion_tolerance_m:
+        return "occluded"
+    return None

@@ -149,6 +149,11 @@ def place_robot(task: Task, station, context, X_WB, seed: int | None) -> None:
         task.reset(station, context, np.random.default_rng([seed, RESET_STREAM]))
 
 
+#: How `task_area_poses` accepts a navigation end pose, recorded with the results drawn from
+#: it (a run drawn under another rule stands the robot elsewhere: its trials are other trials).
+NAVIGATION_RULE = "head_camera_sees_target"
+
+
 def task_area_poses(
     task: Task,
     station,
@@ -159,10 +164,13 @@ def task_area_poses(
     seed: int | None = None,
 ) -> np.ndarray:
     """`num` base poses drawn like navigation end poses: uniform in the task area (design §3:
-    2 × 2 m, ±30°) around reference pose `reference`, the target in view, the robot free of
-    the scene (the simulator's geometry). With `seed`, the task state is reset at each
-    candidate as trial `seed` would be (`place_robot`: for drop the box moves with the hand);
-    without, only the base moves. The context is left untouched."""
+    2 × 2 m, ±30°) around reference pose `reference`, the robot free of the scene (the
+    simulator's geometry) and the target seen by the head camera (`Station.target_visibility`:
+    in the image and not hidden by the scene or by the robot's own arm, the rule the training
+    viewpoints pass; a bearing test alone let the arm hide the box from close up). With
+    `seed`, the task state is reset at each candidate as trial `seed` would be (`place_robot`:
+    for drop the box moves with the hand); without, only the base moves. The context is left
+    untouched."""
     references = task.reference_poses(station, context)
     X_WRef = references[reference % len(references)]
     p_WTarget = task.target_position(station, context)
@@ -173,7 +181,10 @@ def task_area_poses(
         keep = in_view(poses)
         for i in np.flatnonzero(keep):
             place_robot(task, station, scratch, poses[i], seed)
-            keep[i] = start_in_collision(station, scratch) is None
+            keep[i] = (
+                start_in_collision(station, scratch) is None
+                and station.target_visibility(scratch, p_WTarget) is None
+            )
         return keep
 
     return sample_region(TASK_AREA, X_WRef, rng, num, p_WTarget=p_WTarget, accept=free)

@@ -4,6 +4,7 @@ scene-change detection and robot–scene contacts (unit-testable without a Diagr
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -143,15 +144,25 @@ def capture_view(station, root_context) -> tuple[PointCloudXYZRGB, DepthView]:
 
 
 def sample_navigation_pose(
-    X_WRef: np.ndarray, p_WTarget: np.ndarray, checker, rng: np.random.Generator
+    X_WRef: np.ndarray,
+    p_WTarget: np.ndarray,
+    checker,
+    rng: np.random.Generator,
+    sees_target: Callable[[np.ndarray], bool] | None = None,
 ) -> np.ndarray | None:
     """A navigation end pose: uniform in the stage's task area (design §3: 2 × 2 m, ±30°
-    around the reference pose), the target in view, the footprint free in `checker`; None
-    when the area holds none."""
+    around the reference pose), the target within the camera's bearing, the footprint free in
+    `checker` and, with `sees_target` (pose → bool), the target seen from there (the
+    sequencer renders the head camera: `Station.target_visibility`); None when the area holds
+    none."""
     in_view = target_in_view(p_WTarget)
 
     def accept(poses):
-        return in_view(poses) & checker.are_free(poses)
+        keep = in_view(poses) & checker.are_free(poses)
+        if sees_target is not None:
+            for i in np.flatnonzero(keep):
+                keep[i] = sees_target(poses[i])
+        return keep
 
     try:
         return sample_region(TASK_AREA, X_WRef, rng, 1, p_WTarget=p_WTarget, accept=accept)[0]

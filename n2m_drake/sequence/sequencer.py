@@ -1,12 +1,12 @@
 """The Sequencer: one LeafSystem with a discrete mode that runs the stages (design §7).
 
-Per stage: NAVIGATE (plan to a navigation end pose drawn in the stage's task area with the
-target in view, drive there) → PERCEIVE (the head camera's view joins the map) → PREDICT (the
-stage's predictor system) → REPOSITION (plan and drive to the predicted pose; with
-``replan_on_change`` re-predict when the scene changes; with ``repredict_m`` PERCEIVE and
-PREDICT once more from the pose reached, and drive again if that lands elsewhere) →
-MANIPULATE (the stage's policy until
-the task's monitor reports success or failure, or its timeout) → the next stage, DONE or
+Per stage: NAVIGATE (plan to a navigation end pose drawn in the stage's task area from which
+the head camera sees the target, drive there) → PERCEIVE (the head camera's view joins the
+map) → PREDICT (the stage's predictor system) → REPOSITION (plan and drive to the predicted
+pose; with ``replan_on_change`` re-predict when the scene changes; with ``repredict_m``
+PERCEIVE and PREDICT once more from the pose reached, and drive again if that lands
+elsewhere) → MANIPULATE (the stage's policy until the task's monitor reports success or
+failure, or its timeout) → the next stage, DONE or
 FAILED. Every failure is recorded as an outcome with a reason, never raised.
 
 The station's plant state arrives on an input; the sequencer copies it into a private
@@ -323,9 +323,15 @@ class Sequencer(LeafSystem):
         X_WRef = task.reference_poses(self.station, self._scratch)[0]
         p_target = task.target_position(self.station, self._scratch)
         rng = np.random.default_rng([self.seed, NAV_STREAM, k])
+        probe = self._scratch.Clone()
+
+        def sees_target(pose) -> bool:
+            self.station.set_base_pose(probe, pose)
+            return self.station.target_visibility(probe, p_target) is None
+
         reason = "no_free_navigation_pose"
         for _ in range(self.config.nav_pose_tries):
-            nav = sample_navigation_pose(X_WRef, p_target, self._checker_now(), rng)
+            nav = sample_navigation_pose(X_WRef, p_target, self._checker_now(), rng, sees_target)
             if nav is None:
                 break
             result = self._plan(seq, rec, Mode.NAVIGATE, nav, t)

@@ -7,7 +7,7 @@ from pydrake.systems.framework import EventStatus
 from n2m_drake.predictors.base import PosePrediction
 from n2m_drake.scenario import load_scenario
 from n2m_drake.sequence.builder import build_sequence
-from n2m_drake.sequence.core import TERMINAL, Mode
+from n2m_drake.sequence.core import TERMINAL, Mode, sample_navigation_pose
 from n2m_drake.tasks.base import TaskMonitor, TaskStatus
 from n2m_drake.tasks.pick import BOX_BODY, PickTask
 
@@ -106,10 +106,21 @@ def reference_pose(observation):
 
 
 def test_happy_path_visits_every_mode_in_order():
+    seen = []
+
+    def on_mode(mode, sequence, root):  # where NAVIGATE brought the base, the camera sees the box
+        if mode == Mode.PERCEIVE:
+            p_WBox = sequence.station.plant.EvalBodyPoseInWorld(
+                sequence.station.plant_context(root),
+                sequence.station.plant.GetBodyByName(BOX_BODY),
+            ).translation()
+            seen.append(sequence.station.target_visibility(root, p_WBox))
+
     # replan_on_change in a static scene: the views during REPOSITION change nothing.
     modes, record, predictor, policy, sequence, context = run(
-        reference_pose, overrides=", replan_on_change: true, replan_period_s: 0.2"
+        reference_pose, overrides=", replan_on_change: true, replan_period_s: 0.2", on_mode=on_mode
     )
+    assert seen == [None]
     assert modes == [*REACHED, Mode.DONE]
     assert record["outcome"] == "success" and record["reason"] is None
     assert set(record["times_s"]) == {m.name.lower() for m in REACHED}
@@ -207,3 +218,27 @@ def test_a_near_second_prediction_keeps_the_base_where_it_stands():
     np.testing.assert_allclose(pose[:2], record["predicted_pose"][:2], atol=0.02)
     assert np.hypot(*np.subtract(record["repredicted_pose"][:2], pose[:2])) > 0.03
     assert policy.steps >= 2
+
+
+class AllFree:
+    def are_free(self, poses):
+        return np.ones(len(poses), dtype=bool)
+
+
+def test_a_navigation_pose_is_one_the_target_is_seen_from():
+    X_WRef, p_WTarget = np.zeros(3), np.array([0.55, 0.0, 0.8])
+    asked = []
+
+    def sees_from_far_back(pose):  # stands in for the rendered head camera
+        asked.append(pose)
+        return pose[0] < -0.3
+
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        nav = sample_navigation_pose(X_WRef, p_WTarget, AllFree(), rng, sees_from_far_back)
+        assert nav[0] < -0.3
+    assert any(pose[0] >= -0.3 for pose in asked)  # nearer candidates were asked and refused
+    blind = sample_navigation_pose(
+        X_WRef, p_WTarget, AllFree(), np.random.default_rng(0), lambda pose: False
+    )
+    assert blind is None  # a recorded no_free_navigation_pose, not an exception
