@@ -47,11 +47,17 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
         raise
 
 
+def write_figure(path: str | Path, figure, dpi: int = 120, fmt: str | None = None) -> None:
+    """Saves a matplotlib figure atomically (`write_atomic`), in `fmt` (default: the path's
+    suffix, e.g. ``png`` or ``svg``)."""
+    data = io.BytesIO()
+    figure.savefig(data, format=fmt or Path(path).suffix.lstrip(".") or "png", dpi=dpi)
+    write_atomic(path, data.getvalue())
+
+
 def write_png(path: str | Path, figure, dpi: int = 120) -> None:
     """Saves a matplotlib figure as PNG, atomically (`write_atomic`)."""
-    png = io.BytesIO()
-    figure.savefig(png, format="png", dpi=dpi)
-    write_atomic(path, png.getvalue())
+    write_figure(path, figure, dpi, fmt="png")
 
 
 def write_json(path: str | Path, obj) -> None:

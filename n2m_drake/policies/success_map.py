@@ -24,7 +24,7 @@ import numpy as np
 
 from n2m_drake.cli import check_output_file, nonneg_float, positive_float, positive_int, run_main
 from n2m_drake.policies.evaluate import evaluate, make_trials, resolve_policy
-from n2m_drake.runs import write_json
+from n2m_drake.runs import write_figure, write_json
 from n2m_drake.tasks import make_task, task_names
 
 
@@ -79,8 +79,8 @@ def plot_maps(maps: dict, half_m: float, step_m: float, title: str, output: Path
     fig.colorbar(im, ax=axes[0].tolist(), label="success rate")
     fig.suptitle(title)
     output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output.with_suffix(".png"), dpi=110)
-    fig.savefig(output.with_suffix(".svg"))
+    write_figure(output.with_suffix(".png"), fig, dpi=110)
+    write_figure(output.with_suffix(".svg"), fig)
     plt.close(fig)
 
 

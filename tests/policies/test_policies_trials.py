@@ -50,4 +50,6 @@ def test_success_map_cells_keep_reference_modes_apart(tmp_path):
     cells = cell_rates({"trials": trials})
     assert cells == {(0, 0.1, 0.0): [1, 1], (1, 0.1, 0.0): [1, 2], (0, 0.0, -0.1): [0, 1]}
     plot_maps({"cnn": cells}, 0.1, 0.1, "modes", tmp_path / "map")
-    assert (tmp_path / "map.png").stat().st_size > 0
+    assert (tmp_path / "map.png").read_bytes().startswith(b"\x89PNG")
+    assert "<svg" in (tmp_path / "map.svg").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map.png", "map.svg"]  # no temp left

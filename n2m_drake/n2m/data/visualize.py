@@ -31,6 +31,7 @@ from n2m_drake.n2m.data.dataset import VIEW_STREAM
 from n2m_drake.n2m.data.render import SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
 from n2m_drake.perception.occupancy import Footprint
+from n2m_drake.runs import write_figure
 
 STATUS_COLOURS = ("tab:green", "tab:red", "tab:gray", "tab:orange", "tab:purple")
 
@@ -157,7 +158,7 @@ def render_check(
     fig.tight_layout()
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, dpi=110)
+    write_figure(output, fig, dpi=110)
     plt.close(fig)
     return {
         "rollout": rollout.index,
