@@ -17,8 +17,10 @@ import concurrent.futures
 import contextlib
 import functools
 import multiprocessing
+import multiprocessing.connection
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -89,14 +91,32 @@ def _init_worker(initializer: Callable[[], None] | None) -> None:
         initializer()
 
 
-def terminate_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
+#: How long terminated workers get to exit before they are killed (SIGKILL).
+TERMINATE_GRACE_S = 5.0
+
+
+def terminate_pool(
+    pool: concurrent.futures.ProcessPoolExecutor, grace_s: float = TERMINATE_GRACE_S
+) -> None:
     """Terminates the pool's workers now (their tasks are lost) and reaps them.
 
-    ``ProcessPoolExecutor`` has no public way to stop a running task before Python 3.14
-    (``terminate_workers``); its ``_processes`` map is the documented-by-source way there.
+    Each worker gets SIGTERM, and SIGKILL if it has not exited `grace_s` later (a worker that
+    ignores or defers SIGTERM, e.g. inside native code, must not hold the parent's exit: the
+    pool's shutdown waits for every worker). ``ProcessPoolExecutor`` has no public way to stop
+    a running task before Python 3.14 (``terminate_workers``); its ``_processes`` map is the
+    documented-by-source way there. A process's sentinel, not ``is_alive``, tells its exit:
+    the pool's own thread may reap it first.
     """
-    for process in list((pool._processes or {}).values()):
+    processes = list((pool._processes or {}).values())
+    for process in processes:
         process.terminate()
+    alive = {process.sentinel: process for process in processes}
+    deadline = time.monotonic() + grace_s
+    while alive and (left := deadline - time.monotonic()) > 0:
+        for sentinel in multiprocessing.connection.wait(list(alive), timeout=left):
+            alive.pop(sentinel)
+    for process in alive.values():
+        process.kill()
     pool.shutdown(wait=True, cancel_futures=True)
 
 
