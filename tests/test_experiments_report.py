@@ -197,3 +197,24 @@ def test_bench_table_names_the_cpu_and_the_precision_it_chose():
     assert "| N2M inference, head-camera cloud in → free pose out (ms) | 12.8 |" in lines
     assert "| N2M training step, batch 32 (samples/s) | 114 |" in lines
     assert not any("fp32" in line for line in lines[1:])  # rows without a value are left out
+
+
+def test_success_maps_name_their_grid_and_a_run_in_progress_is_left_out(tmp_path):
+    def success_map(name, half_m, step_m, rate):
+        cells = [{"dx": 0.0, "dy": 0.0, "successes": 3, "trials": 3}]
+        maps = {"cnn": {"success_rate": rate, "cells": cells, "cells_expert_ok_policy_fails": 1}}
+        args = {"policies": ["cnn"], "trials": 3, "half_m": half_m, "step_m": step_m}
+        _write(tmp_path / "artifacts" / "success_maps" / f"{name}.json",
+               {"task": "pick", "command": f"map {name}", "args": args, "maps": maps})  # fmt: skip
+
+    success_map("pick", 0.3, 0.1, 0.41)
+    success_map("pick_fine", 0.1, 0.05, 0.87)
+    partial = tmp_path / "artifacts" / "success_maps" / "drop.partial.json"
+    _write(partial, {"key": {}, "results": {}})
+    lines = report.success_map_lines(tmp_path)
+    headings = [line for line in lines if line.startswith("**")]
+    assert headings == [
+        "**pick**, ±0.3 m at 10 cm, 3 trials per cell — `map pick`",
+        "**pick**, ±0.1 m at 5 cm, 3 trials per cell — `map pick_fine`",
+    ]
+    assert "| cnn | 0.41 | 1 of 1 |" in lines and "| cnn | 0.87 | 1 of 1 |" in lines

@@ -142,6 +142,8 @@ def policy_table(root: Path) -> list[str]:
 def success_map_lines(root: Path) -> list[str]:
     lines = []
     for path in sorted((root / "artifacts" / "success_maps").glob("*.json")):
+        if path.name.endswith(".partial.json"):  # a run in progress
+            continue
         m = load_json(path)
         a = m["args"]
         command = m.get("command") or (
@@ -149,7 +151,11 @@ def success_map_lines(root: Path) -> list[str]:
             f"{' '.join(a['policies'])} --trials {a['trials']} --half_m {a['half_m']} "
             f"--step_m {a['step_m']} --output {a['output']}"
         )
-        lines += [f"**{m['task']}** — `{command}`", ""]
+        grid = (
+            f"±{a['half_m']} m at {100 * a['step_m']:.0f} cm, {a['trials']} "
+            f"trial{'s' if a['trials'] != 1 else ''} per cell"
+        )
+        lines += [f"**{m['task']}**, {grid} — `{command}`", ""]
         lines += [
             "| policy | mean success over the grid | cells: expert succeeds, policy fails |",
             "|---|---|---|",
