@@ -218,3 +218,24 @@ def test_success_maps_name_their_grid_and_a_run_in_progress_is_left_out(tmp_path
         "**pick**, ±0.1 m at 5 cm, 3 trials per cell — `map pick_fine`",
     ]
     assert "| cnn | 0.41 | 1 of 1 |" in lines and "| cnn | 0.87 | 1 of 1 |" in lines
+
+
+def test_demo_seeds_table_gives_each_seeds_distance_to_the_reference_and_outcome(tmp_path):
+    def trial(seed, pick_m, picked):
+        pick = {"stage": "pick", "outcome": "success" if picked else "failed",
+                "reason": None if picked else "grasp_missed", "reference_dist_m": pick_m,
+                "reference_yaw_deg": 3.0}  # fmt: skip
+        drop = {"stage": "drop", "outcome": "success" if picked else "not_reached",
+                "reason": None, "reference_dist_m": 0.05 if picked else None,
+                "reference_yaw_deg": 2.0 if picked else None}  # fmt: skip
+        return {"seed": seed, "success": picked, "stages": [pick, drop]}
+
+    trials = [trial(s, 0.30 if s == 0 else 0.04, s != 0) for s in range(12)][::-1]
+    _write(tmp_path / "artifacts" / "sequence" / "pick_drop" / "n2m" / "metrics.json",
+           {"summary": {"command": "rs"}, "trials": trials})  # fmt: skip
+    lines = report.demo_seeds_table(tmp_path)
+    rows = [line for line in lines if line.startswith("| ") and line[2].isdigit()]
+    assert len(rows) == 10 and rows[0].startswith("| 0 |")  # seeds 0-9, in order
+    assert rows[0] == "| 0 | 0.300 m, 3° | failed (grasp_missed) | — | not_reached | no |"
+    assert rows[1] == "| 1 | 0.040 m, 3° | success | 0.050 m, 2° | success | yes |"
+    assert "within 10 cm of its reference in 9/10 seeds; all stages succeeded in 9/10" in lines[-1]

@@ -314,6 +314,39 @@ def sequence_table(root: Path) -> list[str]:
     return lines or ["_No sequence runs yet._"]
 
 
+def demo_seeds_table(root: Path, num: int = 10) -> list[str]:
+    """`make demo` is ``run_sequence --task pick_drop`` with N2M and seed 0: the first `num`
+    trials of the N2M run (trial i = seed i) are its runs with ``--seed 0 … num − 1``. Per
+    seed and stage: how far the predicted pose stood from the stage's reference and whether
+    the stage succeeded."""
+    m = load_json(root / "artifacts" / "sequence" / "pick_drop" / "n2m" / "metrics.json")
+    if not m:
+        return ["_No N2M pick_drop run yet._"]
+    trials = sorted(m["trials"], key=lambda t: t["seed"])[:num]
+    stages = [s["stage"] for s in trials[0]["stages"]]
+    lines = [
+        "| seed | " + " | ".join(f"{s}: pose → reference | {s}" for s in stages) + " | all |",
+        "|---|" + "---|---|" * len(stages) + "---|",
+    ]
+    for t in trials:
+        cells = [str(t["seed"])]
+        for s in t["stages"]:
+            d = s.get("reference_dist_m")
+            cells.append("—" if d is None else f"{d:.3f} m, {s['reference_yaw_deg']:.0f}°")
+            cells.append(s["outcome"] if s["outcome"] != "failed" else f"failed ({s['reason']})")
+        cells.append("yes" if t["success"] else "no")
+        lines.append(f"| {' | '.join(cells)} |")
+    first = [t["stages"][0] for t in trials]
+    near = sum(1 for s in first if (s.get("reference_dist_m") or float("inf")) <= 0.10)
+    lines += [
+        "",
+        f"{stages[0]} stage within 10 cm of its reference in {near}/{len(trials)} seeds; "
+        f"all stages succeeded in {sum(t['success'] for t in trials)}/{len(trials)} "
+        f"(`{m['summary'].get('command', '')}`, its trials with seeds 0–{len(trials) - 1}).",
+    ]
+    return lines
+
+
 def _pm(mean, std, scale: float = 1.0, digits: int = 2) -> str:
     if mean is None:
         return "—"

@@ -25,6 +25,7 @@ from pathlib import Path
 from n2m_drake.cli import UserError, run_main
 from n2m_drake.experiments.n2m_tables import (
     benchmark_table,
+    demo_seeds_table,
     load_json,
     n2m_table,
     pretraining_table,
@@ -178,6 +179,7 @@ def render(root: Path = REPO_ROOT) -> str:
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
     lines += ["", "### Benchmark: predictors × policies over seeds", "", *benchmark_table(root)]
     lines += ["", "### The full job: navigate → reposition → manipulate", "", *sequence_table(root)]
+    lines += ["", "### `make demo` over seeds 0–9", "", *demo_seeds_table(root)]
     return "\n".join(lines).rstrip() + "\n"
 
 
