@@ -173,8 +173,12 @@ def task_area_poses(
     untouched."""
     references = task.reference_poses(station, context)
     X_WRef = references[reference % len(references)]
-    p_WTarget = task.target_position(station, context)
     scratch = context.Clone()
+    if seed is not None:
+        # The target where trial `seed`'s task state puts it: a drawer's or door's handle
+        # moves with its opening (5-10 cm from the default state's).
+        place_robot(task, station, scratch, X_WRef, seed)
+    p_WTarget = task.target_position(station, scratch)
     in_view = target_in_view(p_WTarget)
 
     def free(poses: np.ndarray) -> np.ndarray:

@@ -34,3 +34,21 @@ def test_the_arm_hides_the_box_from_some_bearing_only_poses_and_none_are_drawn()
     # Navigation poses are drawn only where the camera sees it.
     drawn = task_area_poses(task, station, context, np.random.default_rng(1), 8, seed=SEED)
     assert seen_from(drawn) == [None] * 8
+
+
+def test_the_target_tested_is_where_the_trials_task_state_puts_it():
+    # close_door's handle moves with the door's seeded opening: a pose is judged by whether
+    # the camera sees the handle of that door, not of the default one.
+    task = make_task("close_door")
+    seed = 1000000003
+    station, _, diagram = build_rollout(task, task.make_expert(None), seed)
+    context = diagram.CreateDefaultContext()
+    default_handle = task.target_position(station, context)
+    probe = context.Clone()
+    place_robot(task, station, probe, task.reference_poses(station, context)[0], seed)
+    handle = task.target_position(station, probe)
+    assert np.linalg.norm(handle - default_handle) > 0.05  # the opening moved it
+    drawn = task_area_poses(task, station, context, np.random.default_rng(2), 4, seed=seed)
+    for X_WB in drawn:
+        place_robot(task, station, probe, X_WB, seed)
+        assert station.target_visibility(probe, handle) is None
