@@ -246,6 +246,7 @@ sequence:
   replan_period_s: 0.5
   change_points: 50
   change_margin_m: 0.05
+  repredict_m: 0.0
   arm_return_rate_radps: 0.8
   held_object_radius_m: 0.2
   period_s: 0.1
