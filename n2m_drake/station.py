@@ -66,9 +66,9 @@ from pydrake.systems.sensors import RgbdSensor
 from n2m_drake.control.arm import ArmController
 from n2m_drake.control.base import BaseController
 from n2m_drake.models import make_parser
-from n2m_drake.perception.camera import CameraIntrinsics, target_visibility
+from n2m_drake.perception.camera import CameraIntrinsics
 from n2m_drake.perception.cameras import add_rgbd_sensor, robot_render_labels
-from n2m_drake.perception.cloud import PointCloudXYZRGB
+from n2m_drake.perception.cloud import PointCloudXYZRGB, target_visibility
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
 from n2m_drake.perception.stitch import capture_yaws, stitch
 from n2m_drake.scenario import PoseRandomization, Scenario
@@ -157,7 +157,7 @@ class Station:
 
     def target_visibility(self, root_context: Context, p_WTarget) -> str | None:
         """Renders the head camera's depth now: None when it sees `p_WTarget`, else why not
-        (`perception.camera.target_visibility`: out of the image, out of range, or hidden by
+        (`perception.cloud.target_visibility`: out of the image, out of range, or hidden by
         the scene or the robot's own body — the rule the training viewpoints pass)."""
         sensor_context = self.camera.GetMyContextFromRoot(root_context)
         depth = self.camera.depth_image_32F_output_port().Eval(sensor_context)

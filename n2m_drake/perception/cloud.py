@@ -262,3 +262,48 @@ def depth_rgb_to_cloud_W(
         points_C, pixel_index = points_C[keep], pixel_index[keep]
     colours = rgb[:, :, :3].reshape(-1, 3)[pixel_index]
     return PointCloudXYZRGB(_apply_transform(X_WC, points_C), colours.astype(np.uint8))
+
+
+#: How much nearer than the target the z-buffer around its pixel may be before the target
+#: counts as hidden: the training views' rule (`n2m.data.augment.AugmentConfig`,
+#: ``occlusion_tolerance_m``; an object's own near face is within ~8 cm of its centre).
+TARGET_OCCLUSION_TOLERANCE_M = 0.10
+
+
+def target_visibility(
+    depth_m: np.ndarray,
+    X_CW: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    p_WTarget,
+    depth_range_m: tuple[float, float],
+    occlusion_tolerance_m: float = TARGET_OCCLUSION_TOLERANCE_M,
+) -> str | None:
+    """Whether a depth camera sees a world point: None when it does, else why not.
+
+    The rule the training viewpoints pass (`n2m.data.augment.select_viewpoints`) applied to a
+    real depth image: the point must project inside the image (``"out_of_image"``) within the
+    sensor's depth range (``"out_of_range"``), and the z-buffer's minimum over the 3×3 pixels
+    around its pixel must not be nearer than the point by more than `occlusion_tolerance_m`
+    (``"occluded"``: by the scene or by the robot's own body, which the depth image holds;
+    Drake writes 0 for a surface nearer than the range, which counts as occluding).
+
+    Args:
+        depth_m: (H, W) z-depth image in metres (Drake's ImageDepth32F: +inf beyond range).
+        X_CW: 4×4 pose of the world in the camera frame C (+z forward, +x right, +y down).
+        intrinsics: the camera's pinhole intrinsics (H × W must match `depth_m`).
+        p_WTarget: (3,) the world point.
+        depth_range_m: (near, far) of the sensor.
+    """
+    depth = np.asarray(depth_m, dtype=np.float64).reshape(intrinsics.height, intrinsics.width)
+    X_CW = np.asarray(X_CW, dtype=np.float64)
+    p_C = X_CW[:3, :3] @ np.asarray(p_WTarget, dtype=np.float64) + X_CW[:3, 3]
+    uv, in_image = project_points_to_pixels(p_C[None], intrinsics)
+    if not in_image[0]:
+        return "out_of_image"
+    (u, v), z = uv[0], p_C[2]
+    if not depth_range_m[0] <= z <= depth_range_m[1]:
+        return "out_of_range"
+    window = depth[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2]
+    if float(np.min(window)) < z - occlusion_tolerance_m:
+        return "occluded"
+    return None

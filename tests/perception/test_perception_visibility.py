@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from n2m_drake.perception.camera import CameraIntrinsics, target_visibility
+from n2m_drake.perception.camera import CameraIntrinsics
+from n2m_drake.perception.cloud import target_visibility
 
 K = CameraIntrinsics()  # 320×240, f = 100.7
 RANGE = (0.1, 6.0)
