@@ -118,13 +118,20 @@ def _label_mode(rollout, reference_W: np.ndarray) -> int:
 
 
 def evaluate(
-    checkpoint: Path, data: Path, rollouts: str = "val", views: int = 10, seed: int = 0
+    checkpoint: Path,
+    data: Path,
+    rollouts: str = "val",
+    views: int = 10,
+    seed: int = 0,
+    num_draws: int = 1,
 ) -> dict:
     """Held-out metrics from real head-camera captures at navigation poses, with the
     re-rendered input at the same poses beside them (see the module docstring)."""
     loaded = load_checkpoint(checkpoint)
     augment = _augment_config(loaded.extra)
-    inference = N2MInference(loaded.model, InferenceConfig.for_checkpoint(loaded.extra))
+    inference = N2MInference(
+        loaded.model, InferenceConfig.for_checkpoint(loaded.extra, num_draws=num_draws)
+    )
     manifest = read_manifest(data)
     successes = [e for e in manifest["rollouts"] if e["success"] and e.get("file")]
     loaded_successes = [load_rollout(data / e["file"]) for e in successes]
@@ -230,6 +237,7 @@ def evaluate(
         "capture_shift_m": SHIFT_M,
         "capture_shift_prediction_m_median": float(np.median(shifts)) if shifts else None,
         "capture_shift_pairs": len(shifts),
+        "num_draws": num_draws,
         "collision_free_fraction": float(np.mean([row["collision_free"] for row in rows])),
         "inference_ms_median": med("inference_ms"),
         "num_successful_rollouts": len(successes),
@@ -261,10 +269,16 @@ def main(argv=None) -> int:
         "--views", type=positive_int, default=10, help="navigation poses per rollout"
     )
     parser.add_argument("--seed", type=int, default=0, help="seeds the navigation poses")
+    parser.add_argument(
+        "--num_draws", type=positive_int, default=1,
+        help="point draws per capture, their mixtures averaged (InferenceConfig.num_draws)",
+    )  # fmt: skip
     parser.add_argument("--output", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
     check_output_file(args.output)
-    result = evaluate(args.checkpoint, args.data, args.rollouts, args.views, args.seed)
+    result = evaluate(
+        args.checkpoint, args.data, args.rollouts, args.views, args.seed, args.num_draws
+    )
     result["summary"]["command"] = "python -m n2m_drake.n2m.evaluate " + " ".join(
         sys.argv[1:] if argv is None else argv
     )

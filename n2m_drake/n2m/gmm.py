@@ -170,6 +170,24 @@ class GMMParams:
         m = torch.gather(self.means, 1, order.unsqueeze(-1).expand(-1, -1, POSE_DIM))
         return torch.cat([m[..., :2], wrap_angle(m[..., 2:])], dim=-1)
 
+    def average_over_batch(self) -> GMMParams:
+        """The batch's B mixtures averaged, component by component, into a batch of one.
+
+        For B predictions of the same scene (e.g. different point draws of one capture): the
+        weights are averaged, the means too (θ as the mean of its wrapped offsets from the
+        first mixture's, so ±π cannot cancel), and S = log Σ in the log-Euclidean sense (the
+        mean of the S, so Σ stays positive definite). A component keeps its index in every
+        mixture of the batch, which is what makes the component-wise mean meaningful.
+        """
+        with torch.no_grad(), _no_autocast(self.means.device):
+            means = self.means.float()
+            theta0 = means[:1, :, 2:]
+            theta = theta0 + wrap_angle(means[:, :, 2:] - theta0).mean(dim=0, keepdim=True)
+            mean = torch.cat([means[:, :, :2].mean(dim=0, keepdim=True), theta], dim=-1)
+            weights = self.weights.float().mean(dim=0, keepdim=True)
+            S = self.S.float().mean(dim=0, keepdim=True)
+            return GMMParams.from_weights(weights, mean, S, self.wrap_copies)
+
     def detach(self) -> GMMParams:
         return GMMParams(
             self.log_weights.detach(), self.means.detach(), self.S.detach(), self.wrap_copies

@@ -10,7 +10,11 @@
    (fewer than 2 other drawn voxels in the 3×3×3 block of 8 cm cells around them: all within
    8 cm per axis count, none beyond 16 cm; `perception.filters.grid_inlier_mask`) are
    replaced by redraws among the rest.
-2. **forward** — FPS + kNN grouping and the network (bf16 autocast, one sample).
+2. **forward** — FPS + kNN grouping and the network (bf16 autocast). With `num_draws` > 1
+   the filter draws that many point sets from the same voxels and the network runs on them
+   as one batch; their mixtures are averaged component by component
+   (`GMMParams.average_over_batch`): test-time averaging over the point draw, which removes
+   most of the prediction's dependence on which voxels happened to be drawn.
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density; all
    mapped to world.
@@ -58,6 +62,9 @@ class InferenceConfig:
         bf16: run the network under bf16 autocast; by default only where the CPU runs bf16
             natively (`n2m_drake.cpu.native_bf16`), fp32 elsewhere.
         seed: seeds the point draw and the mixture samples (the same input gives the same pose).
+        num_draws: point sets drawn from the same voxels and run as one batch, their mixtures
+            averaged (1: one draw, the training-time input; the first draw is the same
+            whatever `num_draws` is).
         crop_radius_m, crop_min_height_m: the workspace crop (`AugmentConfig`'s, which
             `for_checkpoint` copies): points farther from the base or lower are dropped first.
     """
@@ -72,6 +79,7 @@ class InferenceConfig:
     occupancy_max_height_m: float = 2.0
     bf16: bool = field(default_factory=native_bf16)
     seed: int = 0
+    num_draws: int = 1
     crop_radius_m: float | None = None
     crop_min_height_m: float | None = None
 
@@ -166,15 +174,26 @@ class N2MInference:
         return cls(loaded.model, config or InferenceConfig.for_checkpoint(loaded.extra))
 
     def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray) -> np.ndarray:
-        """The network's input: (num_points, 6) float32, xyz in B and rgb in [0, 1].
+        """The network's input for one draw: (num_points, 6) float32, xyz in B, rgb in [0, 1]
+        (the first of `draws`)."""
+        return self.draws(cloud_W, X_WB, 1)[0]
 
-        `num_points` voxels are drawn and only their means are computed (the other ~30k
-        voxels of a head-camera view are never used). The outlier rule runs on the drawn
-        points (the density the network sees), ~1 ms, instead of on all the voxels (most of a
-        320 × 240 view is far, sparse surface): an outlier is replaced by a redraw among the
-        inliers.
+    def draws(
+        self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray, num_draws: int | None = None
+    ) -> np.ndarray:
+        """`num_draws` (default: the config's) network inputs, (num_draws, num_points, 6).
+
+        The crop and the voxel grid are computed once; then, per draw, `num_points` voxels are
+        drawn and only their means are computed (the other ~30k voxels of a head-camera view
+        are never used). The outlier rule runs on the drawn points (the density the network
+        sees), ~1 ms, instead of on all the voxels (most of a 320 × 240 view is far, sparse
+        surface): an outlier is replaced by a redraw among the inliers. One seeded generator
+        makes the draws in turn, so draw 0 does not depend on `num_draws`.
         """
         c = self.config
+        num_draws = c.num_draws if num_draws is None else num_draws
+        if num_draws < 1:
+            raise ValueError(f"N2M inference: num_draws must be >= 1, got {num_draws}")
         if len(cloud_W) == 0:
             raise ValueError("N2M inference: the observation cloud is empty")
         rng = np.random.default_rng(c.seed)
@@ -187,8 +206,22 @@ class N2MInference:
                     f"N2M inference: nothing of the observation lies within the workspace crop "
                     f"({c.crop_radius_m} m of the base, above {c.crop_min_height_m} m)"
                 )
-        if c.voxel_m:
-            voxels = VoxelGrid(cloud_W, c.voxel_m)
+        voxels = VoxelGrid(cloud_W, c.voxel_m) if c.voxel_m else None
+        X_BW = se2_inverse(X_WB)
+        points = np.empty((num_draws, c.num_points, 6), dtype=np.float32)
+        for k in range(num_draws):
+            drawn = self._draw_points(cloud_W, voxels, rng)
+            points[k, :, :3] = se2_apply(X_BW, drawn.xyz)
+            points[k, :, 3:] = drawn.rgb.astype(np.float32) / 255.0
+        return points
+
+    def _draw_points(
+        self, cloud_W: PointCloudXYZRGB, voxels: VoxelGrid | None, rng: np.random.Generator
+    ) -> PointCloudXYZRGB:
+        """One draw of `num_points` voxel means (or points, without a voxel filter), with the
+        isolated ones replaced (see `draws`)."""
+        c = self.config
+        if voxels is not None:
             pick = _draw(rng, voxels.num_voxels, c.num_points)
             drawn, distinct = voxels.means(pick), voxels.num_voxels
         else:
@@ -207,10 +240,7 @@ class N2MInference:
                 rows = np.flatnonzero(inlier)
                 refill = rows[_draw(rng, len(rows), c.num_points - len(rows))]
                 drawn = drawn.select(np.concatenate([rows, refill]))
-        points = np.empty((c.num_points, 6), dtype=np.float32)
-        points[:, :3] = se2_apply(se2_inverse(X_WB), drawn.xyz)
-        points[:, 3:] = drawn.rgb.astype(np.float32) / 255.0
-        return points
+        return drawn
 
     def _free(self, cloud_W: PointCloudXYZRGB, poses_W: np.ndarray) -> np.ndarray:
         """Footprint-free flags of `poses_W` in the occupancy grid of `cloud_W`, built only
@@ -233,11 +263,13 @@ class N2MInference:
         c = self.config
         X_WB = np.asarray(X_WB, dtype=np.float64).reshape(3)
         t0 = time.perf_counter()
-        points = self.preprocess(cloud_W, X_WB)
+        points = self.draws(cloud_W, X_WB)
         t1 = time.perf_counter()
-        groups = self.model.group([points])
+        groups = self.model.group(list(points))
         with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=c.bf16):
-            params = self.model(torch.from_numpy(points)[None], groups)
+            params = self.model(torch.from_numpy(points), groups)
+        if len(points) > 1:
+            params = params.average_over_batch()
         t2 = time.perf_counter()
         modes_W = se2_compose(X_WB, params.mode_means()[0].numpy().astype(np.float64))
         candidates_W = modes_W

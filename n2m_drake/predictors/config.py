@@ -45,12 +45,15 @@ class N2M:
     Attributes:
         checkpoint: path of the trained checkpoint (relative to the repo root or absolute).
         num_samples: GMM samples drawn after the mode means.
-        seed: seeds the sampler.
+        seed: seeds the point draw and the sampler.
+        num_draws: point draws of the capture run as one batch, their mixtures averaged
+            (`n2m.inference.InferenceConfig.num_draws`; 1: the training-time input).
     """
 
     checkpoint: str = ""
     num_samples: int = 100
     seed: int = 0
+    num_draws: int = 1
 
 
 @dataclass

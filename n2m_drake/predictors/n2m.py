@@ -38,7 +38,10 @@ class N2MPredictor:
         if task is not None and trained_for is not None and trained_for not in stages(task):
             raise ValueError(f"{path} was trained for task {trained_for!r}, not {task!r}")
         inference = InferenceConfig.for_checkpoint(
-            loaded.extra, num_samples=config.num_samples, seed=config.seed
+            loaded.extra,
+            num_samples=config.num_samples,
+            seed=config.seed,
+            num_draws=config.num_draws,
         )
         self.checkpoint = path
         self.inference = N2MInference(loaded.model, inference)

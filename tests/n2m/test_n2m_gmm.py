@@ -159,3 +159,26 @@ def test_kmeans_start_puts_components_on_the_clusters():
     sigma0 = torch.exp(0.5 * head.s0_diag)
     assert abs(sigma0.max().item() - 0.1) < 1e-6
     assert torch.all(sigma0 >= 0.01 - 1e-7)
+
+
+def test_average_over_batch_is_the_component_wise_mean_and_wraps_theta():
+    weights = torch.tensor([[0.2, 0.8], [0.6, 0.4]])
+    means = torch.tensor(
+        [
+            [[1.0, 0.0, math.pi - 0.1], [0.0, 1.0, 0.0]],
+            [[3.0, 2.0, -math.pi + 0.1], [0.0, 3.0, 0.2]],
+        ]
+    )
+    S = torch.stack(
+        [torch.diag(torch.tensor([0.0, -1.0, -2.0])), torch.diag(torch.tensor([-2.0, -1.0, 0.0]))]
+    )[:, None].expand(2, 2, 3, 3)
+    mixture = GMMParams.from_weights(weights, means, S).average_over_batch()
+    assert mixture.batch_size == 1 and mixture.num_components == 2
+    torch.testing.assert_close(mixture.weights[0], torch.tensor([0.4, 0.6]))
+    torch.testing.assert_close(mixture.means[0, :, :2], torch.tensor([[2.0, 1.0], [0.0, 2.0]]))
+    # π − 0.1 and −π + 0.1 average to π (not 0, as the plain mean would give).
+    assert abs(float(wrap_angle(mixture.means[0, 0, 2] - math.pi))) < 1e-6
+    assert float(mixture.means[0, 1, 2]) == pytest.approx(0.1)
+    # log-Euclidean mean: Σ = expm(mean S), positive definite.
+    torch.testing.assert_close(mixture.S[0, 0], torch.diag(torch.tensor([-1.0, -1.0, -1.0])))
+    assert torch.all(torch.linalg.eigvalsh(mixture.covariances()[0]) > 0)

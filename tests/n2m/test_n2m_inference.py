@@ -7,7 +7,7 @@ import pytest
 import torch
 from pydrake.systems.framework import DiagramBuilder
 
-from n2m_drake.n2m.data.augment import AugmentConfig
+from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose
 from n2m_drake.n2m.encoders import PointNetConfig
 from n2m_drake.n2m.gmm import GMMHeadConfig
 from n2m_drake.n2m.inference import InferenceConfig, N2MInference
@@ -151,3 +151,23 @@ def test_an_isolated_point_stays_an_outlier_when_the_draw_repeats():
     inference = N2MInference(model_aiming_at([0.0, 0.0, 0.0]), InferenceConfig(num_points=2048))
     points = inference.preprocess(cloud, np.zeros(3))
     assert len(points) == 2048 and np.abs(points[:, :3] - [2.05, 0.05, 0.35]).max() < 0.1
+
+
+def test_several_draws_run_as_one_batch_and_average(scene):
+    cloud, *_ = scene
+    model = model_aiming_at([0.5, -0.2, 0.3])
+    one = N2MInference(model, InferenceConfig(num_points=2048))
+    three = N2MInference(model, InferenceConfig(num_points=2048, num_draws=3))
+    draws = three.draws(cloud, X_WB)
+    assert draws.shape == (3, 2048, 6)
+    # The first draw is the single-draw input; the others are different draws.
+    np.testing.assert_array_equal(draws[0], one.preprocess(cloud, X_WB))
+    assert not np.array_equal(draws[1], draws[0]) and not np.array_equal(draws[2], draws[1])
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=one.config.bf16):
+        params = one.model(torch.from_numpy(draws), one.model.group(list(draws)))
+    expected = params.average_over_batch().mode_means()[0, 0].numpy().astype(np.float64)
+    result = three.predict(cloud, X_WB)
+    np.testing.assert_allclose(result.means_W[0], se2_compose(X_WB, expected), atol=1e-5)
+    assert result.X_WB == pytest.approx(three.predict(cloud, X_WB).X_WB)  # seeded
+    with pytest.raises(ValueError, match="num_draws must be >= 1"):
+        N2MInference(model, InferenceConfig(num_points=2048, num_draws=0)).predict(cloud, X_WB)
