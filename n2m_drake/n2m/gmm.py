@@ -242,7 +242,7 @@ class GMMHeadConfig:
 
 
 class GMMHead(nn.Module):
-    """features (B, in_dim) -> GMMParams (B, K); the output is built in fp32."""
+    """features (B, in_dim) -> GMMParams (B, K); the output layer and the mixture are fp32."""
 
     def __init__(self, in_dim: int, config: GMMHeadConfig) -> None:
         super().__init__()
@@ -312,9 +312,13 @@ class GMMHead(nn.Module):
         gradient: a covariance warm-up during which the means learn as in a
         responsibility-weighted least-squares fit (see `fitting.TrainConfig`).
         """
-        raw = self.out(self.mlp(features))
-        with _no_autocast(raw.device):
-            raw = raw.float().reshape(raw.shape[0], self.config.num_components, -1)
+        hidden = self.mlp(features)
+        with _no_autocast(hidden.device):
+            # The output layer runs in fp32 even under bf16 autocast: its means are metres in
+            # the base frame, and bf16's 8-bit mantissa would round them to 1.6 cm steps at
+            # 2–4 m (measured: the capture-shift check's median moves were whole steps).
+            raw = self.out(hidden.float())
+            raw = raw.reshape(raw.shape[0], self.config.num_components, -1)
             logits, means, s_raw = raw[..., 0], raw[..., 1:4], raw[..., 4:]
             if fixed_covariance:
                 S = self.initial_S().expand(raw.shape[0], self.config.num_components, 3, 3)

@@ -143,11 +143,12 @@ def _for_inference(model: N2MNet, bf16: bool) -> N2MNet:
     """An eval-mode copy of `model`; for bf16 autocast, with the Linear layers' weights stored
     in bf16. Autocast casts them to bf16 on every call anyway (the same values), so the
     outputs are identical and the ~20 casts per forward (~0.4 ms) are saved; the other
-    layers (LayerNorm, embeddings' fp32 ops) keep fp32 as autocast wants."""
+    layers (LayerNorm, embeddings' fp32 ops) keep fp32 as autocast wants, and so does the
+    head's output layer, which runs outside autocast (`GMMHead.forward`)."""
     model = copy.deepcopy(model).eval()
     if bf16:
         for module in model.modules():
-            if isinstance(module, torch.nn.Linear):
+            if isinstance(module, torch.nn.Linear) and module is not model.head.out:
                 module.to(torch.bfloat16)
     return model
 

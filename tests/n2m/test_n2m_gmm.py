@@ -182,3 +182,16 @@ def test_average_over_batch_is_the_component_wise_mean_and_wraps_theta():
     # log-Euclidean mean: Σ = expm(mean S), positive definite.
     torch.testing.assert_close(mixture.S[0, 0], torch.diag(torch.tensor([-1.0, -1.0, -1.0])))
     assert torch.all(torch.linalg.eigvalsh(mixture.covariances()[0]) > 0)
+
+
+def test_head_output_layer_is_not_rounded_to_bf16_under_autocast():
+    # Means of a few metres: bf16 would round them to 1/64 m steps.
+    head = GMMHead(16, GMMHeadConfig(hidden_dims=(32,)))
+    with torch.no_grad():
+        head.out.bias[1:4] = torch.tensor([2.345678, -3.210987, 0.123456])
+    feats = torch.randn(4, 16, generator=torch.Generator().manual_seed(0))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        hidden = head.mlp(feats)
+        p = head(feats)
+    torch.testing.assert_close(p.means, head.out(hidden.float())[:, None, 1:4])
+    assert torch.any(p.means != p.means.bfloat16().float())
