@@ -68,7 +68,7 @@ from n2m_drake.control.base import BaseController
 from n2m_drake.models import make_parser
 from n2m_drake.perception.camera import CameraIntrinsics
 from n2m_drake.perception.cameras import add_rgbd_sensor, robot_render_labels
-from n2m_drake.perception.cloud import PointCloudXYZRGB, target_visibility
+from n2m_drake.perception.cloud import DepthView, PointCloudXYZRGB
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
 from n2m_drake.perception.stitch import capture_yaws, stitch
 from n2m_drake.scenario import PoseRandomization, Scenario
@@ -155,17 +155,21 @@ class Station:
             X_WB=self.camera.body_pose_in_world_output_port().Eval(sensor_context),
         )
 
-    def target_visibility(self, root_context: Context, p_WTarget) -> str | None:
-        """Renders the head camera's depth now: None when it sees `p_WTarget`, else why not
-        (`perception.cloud.target_visibility`: out of the image, out of range, or hidden by
-        the scene or the robot's own body — the rule the training viewpoints pass)."""
+    def head_depth_view(self, root_context: Context) -> DepthView:
+        """The head camera's depth image rendered now, with its world→camera transform (the
+        robot's own body is in it)."""
         sensor_context = self.camera.GetMyContextFromRoot(root_context)
         depth = self.camera.depth_image_32F_output_port().Eval(sensor_context)
         X_WB = self.camera.body_pose_in_world_output_port().Eval(sensor_context)
         X_CW = (X_WB @ self.X_BC).inverse().GetAsMatrix4()
-        return target_visibility(
-            np.array(depth.data)[..., 0], X_CW, self.intrinsics, p_WTarget, self.depth_range_m
-        )
+        return DepthView(np.array(depth.data)[..., 0], X_CW, self.intrinsics)
+
+    def target_visibility(self, root_context: Context, p_WTarget) -> str | None:
+        """Renders the head camera's depth now: None when it sees `p_WTarget`, else why not
+        (`perception.cloud.target_visibility`: out of the image, out of range, or hidden by
+        the scene or the robot's own body — the rule the training viewpoints pass)."""
+        view = self.head_depth_view(root_context)
+        return view.target_visibility(p_WTarget, self.depth_range_m)
 
     def capture_stitched_cloud(self, root_context: Context) -> PointCloudXYZRGB:
         """The local scene cloud S: the robot turns in place and captures N times.

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.ndimage import minimum_filter
 
 from n2m_drake.perception.camera import CameraIntrinsics
 from n2m_drake.runs import write_atomic
@@ -307,3 +308,31 @@ def target_visibility(
     if float(np.min(window)) < z - occlusion_tolerance_m:
         return "occluded"
     return None
+
+
+@dataclass
+class DepthView:
+    """One head-camera depth capture: the z-depth image (m; inf beyond range, 0 below it), the
+    world→camera transform and the intrinsics (`Station.head_depth_view` renders one)."""
+
+    depth: np.ndarray
+    X_CW: np.ndarray
+    intrinsics: CameraIntrinsics
+
+    def target_visibility(self, p_WTarget, depth_range_m: tuple[float, float]) -> str | None:
+        """`target_visibility` of a world point in this view: None when it is seen."""
+        return target_visibility(self.depth, self.X_CW, self.intrinsics, p_WTarget, depth_range_m)
+
+    def seen_through(self, xyz_W: np.ndarray, margin_m: float) -> np.ndarray:
+        """(N,) bool: this view looked *past* each point — the depth along the point's ray,
+        even the nearest of the 3 × 3 pixels around it (edges), lies more than `margin_m`
+        beyond it — so the point was not there when this view was taken."""
+        xyz = np.asarray(xyz_W, dtype=np.float64).reshape(-1, 3)
+        p_C = xyz @ self.X_CW[:3, :3].T + self.X_CW[:3, 3]
+        uv, in_image = project_points_to_pixels(p_C, self.intrinsics)
+        depth = np.where(np.isfinite(self.depth), self.depth, 1e3)
+        nearest = minimum_filter(depth, size=3, mode="nearest")
+        beyond = np.zeros(len(xyz), dtype=bool)
+        d = nearest[uv[in_image, 1], uv[in_image, 0]]
+        beyond[in_image] = d > p_C[in_image, 2] + margin_m
+        return beyond

@@ -8,10 +8,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import minimum_filter
 
-from n2m_drake.perception.camera import CameraIntrinsics
-from n2m_drake.perception.cloud import PointCloudXYZRGB, project_points_to_pixels
+from n2m_drake.perception.cloud import DepthView, PointCloudXYZRGB
 from n2m_drake.perception.occupancy import OccupancyGrid
 from n2m_drake.planning.trajectory import BaseTrajectory
 from n2m_drake.tasks.regions import TASK_AREA, sample_region, target_in_view
@@ -128,19 +126,9 @@ class SequenceState:
 
 
 def capture_view(station, root_context) -> tuple[PointCloudXYZRGB, DepthView]:
-    """The head camera's cloud (robot pixels masked) and DepthView rendered now in
-    `root_context`, as `Station.capture_cloud` renders it."""
-    sensor_context = station.camera.GetMyContextFromRoot(root_context)
-    depth = station.camera.depth_image_32F_output_port().Eval(sensor_context)
-    X_WB = station.camera.body_pose_in_world_output_port().Eval(sensor_context)
-    cloud = station.point_cloud_system.cloud_from_images(
-        depth=depth,
-        rgba=station.camera.color_image_output_port().Eval(sensor_context),
-        label=station.camera.label_image_output_port().Eval(sensor_context),
-        X_WB=X_WB,
-    )
-    X_CW = (X_WB @ station.X_BC).inverse().GetAsMatrix4()
-    return cloud, DepthView(np.array(depth.data)[..., 0], X_CW, station.intrinsics)
+    """The head camera's cloud (robot pixels masked) and its DepthView, rendered now in
+    `root_context` (one render: the camera's output ports are cached in the context)."""
+    return station.capture_cloud(root_context), station.head_depth_view(root_context)
 
 
 def sample_navigation_pose(
@@ -179,30 +167,6 @@ def nearest_reference(X_WB, references_WB) -> tuple[np.ndarray, float, float]:
     i = int(np.argmin(dist))
     yaw = np.angle(np.exp(1j * (pose[2] - refs[i, 2])))
     return refs[i], float(dist[i]), float(abs(np.degrees(yaw)))
-
-
-@dataclass
-class DepthView:
-    """One head-camera capture kept for change detection: the z-depth image (m; inf beyond
-    range, 0 below it), the world→camera transform and the intrinsics."""
-
-    depth: np.ndarray
-    X_CW: np.ndarray
-    intrinsics: CameraIntrinsics
-
-    def seen_through(self, xyz_W: np.ndarray, margin_m: float) -> np.ndarray:
-        """(N,) bool: this view looked *past* each point — the depth along the point's ray,
-        even the nearest of the 3 × 3 pixels around it (edges), lies more than `margin_m`
-        beyond it — so the point was not there when this view was taken."""
-        xyz = np.asarray(xyz_W, dtype=np.float64).reshape(-1, 3)
-        p_C = xyz @ self.X_CW[:3, :3].T + self.X_CW[:3, 3]
-        uv, in_image = project_points_to_pixels(p_C, self.intrinsics)
-        depth = np.where(np.isfinite(self.depth), self.depth, 1e3)
-        nearest = minimum_filter(depth, size=3, mode="nearest")
-        beyond = np.zeros(len(xyz), dtype=bool)
-        d = nearest[uv[in_image, 1], uv[in_image, 0]]
-        beyond[in_image] = d > p_C[in_image, 2] + margin_m
-        return beyond
 
 
 def scene_changes(

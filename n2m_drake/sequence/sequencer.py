@@ -25,13 +25,13 @@ from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import ContactResults
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from n2m_drake.perception.cloud import DepthView
 from n2m_drake.planning.ompl_planner import BasePlanner
 from n2m_drake.planning.trajectory import Limits, time_parameterize
 from n2m_drake.predictors.base import PosePrediction
 from n2m_drake.sequence.config import SequenceConfig
 from n2m_drake.sequence.core import (
     TERMINAL,
-    DepthView,
     Mode,
     SceneMap,
     SequenceState,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from n2m_drake.perception.camera import CameraIntrinsics
-from n2m_drake.perception.cloud import target_visibility
+from n2m_drake.perception.cloud import DepthView, target_visibility
 
 K = CameraIntrinsics()  # 320×240, f = 100.7
 RANGE = (0.1, 6.0)
@@ -66,3 +66,20 @@ def test_the_camera_pose_is_applied():
     depth[115:125, 155:165] = 0.4
     assert target_visibility(depth, X_CW_moved, K, [1.0, 0.0, 2.0], RANGE) == "occluded"
     assert target_visibility(depth, X_CW, K, [1.0, 0.0, 2.0], RANGE) is None
+
+
+def test_depth_view_applies_the_rule_and_finds_what_it_looked_past():
+    depth = wall(2.0)
+    depth[115:125, 155:165] = 0.4
+    view = DepthView(depth, X_CW, K)
+    assert view.target_visibility([0.0, 0.0, 2.0], RANGE) == "occluded"
+    assert view.target_visibility([0.3, 0.0, 2.0], RANGE) is None
+    points = np.array(
+        [
+            [0.3, 0.0, 1.0],  # in front of the wall: the view looked past it (not there then)
+            [0.3, 0.0, 2.0],  # on the wall: seen, not past
+            [0.0, 0.0, 1.0],  # behind the near patch: hidden, not past
+            [0.0, 0.0, -1.0],  # behind the camera: outside the view
+        ]
+    )
+    np.testing.assert_array_equal(view.seen_through(points, 0.05), [True, False, False, False])
