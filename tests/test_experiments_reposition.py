@@ -155,6 +155,23 @@ def test_a_retrained_checkpoint_reruns_its_column_alone(tmp_path, monkeypatch):
     assert result["commands"] == ["c3"]  # the earlier calls gave no command
 
 
+def test_a_new_inference_version_reruns_the_n2m_column_alone(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
+    monkeypatch.setattr(reposition, "_predictor", lambda *a, **k: None)  # no real network
+    checkpoint = tmp_path / "n2m.pt"
+    checkpoint.write_bytes(b"weights")
+    out = tmp_path / "r.json"
+    kwargs = {"workers": 1, "output": out, "checkpoint": str(checkpoint)}
+    reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", **kwargs)
+    assert json.loads(out.read_text())["params"]["n2m_inference"] == reposition.INFERENCE_VERSION
+    calls.clear()
+    monkeypatch.setattr(reposition, "INFERENCE_VERSION", reposition.INFERENCE_VERSION + 1)
+    result = reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", **kwargs)
+    assert calls == [(0, ("n2m",)), (1, ("n2m",))]  # same weights, other inference: rerun
+    assert result["params"]["n2m_inference"] == reposition.INFERENCE_VERSION
+
+
 def test_added_predictors_fill_in_the_finished_trials_and_none_are_dropped(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))

@@ -48,6 +48,7 @@ import numpy as np
 from n2m_drake.backends import BACKENDS, Backend, TaskFailed, run_tasks
 from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.experiments.reposition_resume import merge_previous, missing_columns
+from n2m_drake.n2m.inference import INFERENCE_VERSION
 from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
 from n2m_drake.policies.rollout import (
     NAVIGATION_RULE,
@@ -284,6 +285,7 @@ def run(
     # path must not resume (and silently keep) trials of the old one.
     if "n2m" in predictors:
         params["checkpoint_sha256"] = _digest(repo_path(params["checkpoint"]))
+        params["n2m_inference"] = INFERENCE_VERSION
     if spec.kind == "learned":
         params["policy_sha256"] = _digest(repo_path(policy))
     if "mobipi" in predictors:

@@ -42,6 +42,11 @@ from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask, workspace_mask
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 
+# Bumped whenever the same checkpoint and input give other poses (results keyed by it, e.g.
+# `experiments.reposition`'s N2M column, are then run again). 2: the head's output layer in
+# fp32 under bf16 autocast.
+INFERENCE_VERSION = 2
+
 
 @dataclass(frozen=True)
 class InferenceConfig:
