@@ -20,6 +20,7 @@ from n2m_drake.n2m.data.dataset import N2MDataset
 from n2m_drake.n2m.fitting import Batch
 from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.grouping import FpsConfig, GroupLevel, group_batch
+from n2m_drake.n2m.losses import view_pair_gaps_m
 from n2m_drake.n2m.model import N2MNet
 
 VAL_SUBSET_STREAM = 31  # seeds the validation subset, with the split seed
@@ -43,6 +44,7 @@ def to_batch(collated: dict[str, Any]) -> Batch:
         points=collated["points"],
         groups=collated["groups"].to_torch(),
         poses=collated["poses"],
+        rollouts=collated.get("rollout"),
     )
 
 
@@ -57,11 +59,13 @@ def mode_errors(params: GMMParams, poses: torch.Tensor) -> tuple[np.ndarray, np.
 
 @torch.inference_mode()
 def validate(model: N2MNet, loader, bf16: bool | None = None) -> dict[str, float]:
-    """Mean NLL and nearest-mode errors over `loader` (empty loader: NaNs); `bf16` None:
-    where the CPU runs it natively."""
+    """Mean NLL and nearest-mode errors over `loader` (empty loader: NaNs), and, where batches
+    hold several views of a rollout, the median gap between their modes in the label's frame
+    (`val_view_gap_m`, `losses.view_pair_gaps_m`); `bf16` None: where the CPU runs it
+    natively."""
     bf16 = native_bf16() if bf16 is None else bf16
     model.eval()
-    nll, pos, yaw = [], [], []
+    nll, pos, yaw, gaps = [], [], [], []
     for collated in loader:
         batch = to_batch(collated)
         with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
@@ -70,10 +74,19 @@ def validate(model: N2MNet, loader, bf16: bool | None = None) -> dict[str, float
         p, y = mode_errors(params, batch.poses)
         pos.append(p)
         yaw.append(y)
+        if batch.rollouts is not None:
+            gaps.append(view_pair_gaps_m(params, batch.poses.float(), batch.rollouts).numpy())
     model.train()
     if not nll:
-        return {"val_nll": math.nan, "val_pos_err_m": math.nan, "val_yaw_err_deg": math.nan}
+        return {
+            "val_nll": math.nan,
+            "val_pos_err_m": math.nan,
+            "val_yaw_err_deg": math.nan,
+            "val_view_gap_m": math.nan,
+        }
+    gaps = np.concatenate(gaps) if gaps else np.zeros(0)
     return {
+        "val_view_gap_m": float(np.median(gaps)) if len(gaps) else math.nan,
         "val_nll": float(np.concatenate(nll).mean()),
         "val_pos_err_m": float(np.median(np.concatenate(pos))),
         "val_yaw_err_deg": float(np.degrees(np.median(np.concatenate(yaw)))),

@@ -24,11 +24,13 @@ from n2m_drake.n2m.model import N2MNet
 
 @dataclass
 class Batch:
-    """points (B, N, 6) xyz+rgb, groups (torch indices for the model's levels), poses (B, 3)."""
+    """points (B, N, 6) xyz+rgb, groups (torch indices for the model's levels), poses (B, 3),
+    and the samples' rollout ids (B,) where known (the view-consistency term pairs by them)."""
 
     points: Tensor
     groups: CloudGroups
     poses: Tensor
+    rollouts: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -151,7 +153,7 @@ def fit(
             enabled=train_config.bf16_autocast,
         ):
             params = model(batch.points, batch.groups, fixed_covariance=fixed)
-        loss, terms = n2m_loss(params, batch.poses, loss_config)
+        loss, terms = n2m_loss(params, batch.poses, loss_config, batch.rollouts)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         max_norm = train_config.grad_clip_norm if train_config.grad_clip_norm else math.inf

@@ -9,6 +9,13 @@
 - H_mode = Σ_k w_k H_k, the weighted entropy of the components (maximised: no mode
   becomes overly narrow).
 
+Ours, beside them (off by default): + α_view·C, the view-consistency term. Two samples of one
+rollout are two views of one scene with one label, so their mixtures should agree where the
+scene is: C is the mean, over the batch's pairs of samples from the same rollout, of
+Σ_k w̄_k ‖m_a,k − m_b,k‖² with m = each component's mean expressed in the label's frame
+(L⁻¹ ∘ μ, which removes the sample's own frame; x, y in m, θ wrapped, in rad) and w̄ the pair's
+mean weights. A random batch of 32 over 80 rollouts holds ~6 such pairs.
+
 Each term is averaged over the batch and each coefficient is applied as written (the
 official implementation's nesting bug silently zeroed them; tests check that a non-zero
 coefficient changes the loss and zero removes the term). D is unbounded above, so a
@@ -40,12 +47,15 @@ class LossConfig:
         inter_mode_distance: α_dist, reward for the Mahalanobis distance between means.
         mode_entropy: α_mode, reward for the weighted entropy of the components.
         distance_cap: saturation of each pair's distance term (None: unbounded).
+        view_consistency: α_view, penalty on the disagreement of views of one rollout (needs
+            the samples' rollout ids).
     """
 
     weight_entropy: float = 0.01
     inter_mode_distance: float = 0.001
     mode_entropy: float = 0.01
     distance_cap: float | None = 25.0
+    view_consistency: float = 0.0
 
 
 def weight_entropy(params: GMMParams) -> Tensor:
@@ -80,15 +90,59 @@ def mode_entropy(params: GMMParams) -> Tensor:
     return (params.weights * params.component_entropies()).sum(-1)
 
 
+def _in_label_frame(means: Tensor, poses: Tensor) -> Tensor:
+    """(B, K, 3) means expressed in each sample's label frame L⁻¹ ∘ μ (poses (B, 3))."""
+    c, s = torch.cos(poses[:, 2])[:, None], torch.sin(poses[:, 2])[:, None]
+    d = means[..., :2] - poses[:, None, :2]
+    x = c * d[..., 0] + s * d[..., 1]
+    y = -s * d[..., 0] + c * d[..., 1]
+    theta = wrap_angle(means[..., 2] - poses[:, None, 2])
+    return torch.stack([x, y, theta], dim=-1)
+
+
+def _view_pair_terms(params: GMMParams, poses: Tensor, rollouts: Tensor) -> tuple[Tensor, Tensor]:
+    """For every pair of samples with equal `rollouts` ids (B,): the differences (P, K, 3) of
+    their component means in their label frames (θ wrapped) and the pair's mean weights
+    (P, K), detached."""
+    same = rollouts[:, None] == rollouts[None, :]
+    a, b = torch.nonzero(torch.triu(same, diagonal=1), as_tuple=True)
+    m = _in_label_frame(params.means, poses)
+    d = m[a] - m[b]
+    d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], dim=-1)
+    return d, 0.5 * (params.weights[a] + params.weights[b]).detach()
+
+
+def view_consistency(params: GMMParams, poses: Tensor, rollouts: Tensor) -> Tensor:
+    """Scalar C (module docstring) over the pairs of samples with equal `rollouts` ids (B,);
+    0 when the batch holds no such pair."""
+    d, w = _view_pair_terms(params, poses, rollouts)
+    if len(d) == 0:
+        return params.means.new_zeros(())
+    return (w * (d**2).sum(-1)).sum(-1).mean()
+
+
+def view_pair_gaps_m(params: GMMParams, poses: Tensor, rollouts: Tensor) -> Tensor:
+    """(P,) how far apart (m, x-y, weight-averaged over components) two views of one rollout
+    put the scene's modes: the validation counterpart of the capture-shift check."""
+    d, w = _view_pair_terms(params, poses, rollouts)
+    return torch.sqrt((w * (d[..., :2] ** 2).sum(-1)).sum(-1))
+
+
 def n2m_loss(
-    params: GMMParams, poses: Tensor, config: LossConfig = LossConfig()
+    params: GMMParams,
+    poses: Tensor,
+    config: LossConfig = LossConfig(),
+    rollouts: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Total loss (scalar, differentiable) and its detached terms for poses (B, 3).
 
     The dict holds `loss`, `nll`, `weight_entropy`, `inter_mode_distance` and
     `mode_entropy` (batch means before their coefficients; every term is reported, but
-    only terms with a non-zero coefficient enter the total).
+    only terms with a non-zero coefficient enter the total), and `view_consistency` when the
+    samples' `rollouts` ids (B,) are given.
     """
+    if config.view_consistency != 0.0 and rollouts is None:
+        raise ValueError("LossConfig.view_consistency needs the samples' rollout ids")
     with torch.autocast(device_type=poses.device.type, enabled=False):
         params = GMMParams(
             params.log_weights.float(), params.means.float(), params.S.float(), params.wrap_copies
@@ -104,5 +158,9 @@ def n2m_loss(
             coefficient = getattr(config, name)
             if coefficient != 0.0:
                 total = total - coefficient * terms[name]
+        if rollouts is not None:
+            terms["view_consistency"] = view_consistency(params, poses.float(), rollouts)
+            if config.view_consistency != 0.0:
+                total = total + config.view_consistency * terms["view_consistency"]
     terms["loss"] = total
     return total, {name: value.detach() for name, value in terms.items()}

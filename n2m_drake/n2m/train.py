@@ -224,6 +224,7 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
             "step": step,
             "train_loss": means["loss"],
             "train_nll": means["nll"],
+            "train_view_consistency": means.get("view_consistency"),
             "lr": result.history[-1]["lr"],
             "skipped_steps": result.skipped_steps,
             "epoch_s": epoch_s,

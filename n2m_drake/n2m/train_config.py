@@ -8,7 +8,13 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from n2m_drake.cli import DefaultsHelpFormatter, nonneg_int, positive_float, positive_int
+from n2m_drake.cli import (
+    DefaultsHelpFormatter,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+)
 from n2m_drake.n2m.data.augment import VIEW_SOURCES, AugmentConfig
 from n2m_drake.n2m.data.render import RenderParams
 from n2m_drake.n2m.encoders import ENCODER_REGISTRY, encoder_config
@@ -177,6 +183,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="training views: S re-rendered (the paper's augmentation) or the simulator's "
         "head camera at the same viewpoints (the upper bound; n2m.data.sim_views)",
     )  # fmt: skip
+    parser.add_argument(
+        "--view_consistency", type=nonneg_float, default=0.0,
+        help="α_view: penalty on the disagreement of two views of one rollout (losses)",
+    )  # fmt: skip
     parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--copy_to", type=Path, help="also copy the best checkpoint here")
@@ -204,6 +214,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         task=args.task,
         data=str(args.data),
         model=ModelConfig(encoder=encoder_config(args.encoder), head=GMMHeadConfig(k)),
+        loss=LossConfig(view_consistency=args.view_consistency),
         optim=TrainConfig(lr=args.lr, warmup_steps=2 if args.debug else 50),
         augment=AugmentConfig(
             num_viewpoints=debug.get("num_viewpoints", args.num_viewpoints),

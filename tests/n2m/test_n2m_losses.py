@@ -13,6 +13,8 @@ from n2m_drake.n2m.losses import (
     inter_mode_distance,
     mode_entropy,
     n2m_loss,
+    view_consistency,
+    view_pair_gaps_m,
     weight_entropy,
 )
 
@@ -110,3 +112,45 @@ def test_gradients_finite_over_many_random_steps():
         for prm in head.parameters():
             assert torch.all(torch.isfinite(prm.grad)), step
         opt.step()
+
+
+def _se2(X, p):
+    """X ∘ p for planar poses (B, 3)."""
+    c, s = torch.cos(X[:, 2]), torch.sin(X[:, 2])
+    x = X[:, 0] + c * p[:, 0] - s * p[:, 1]
+    y = X[:, 1] + s * p[:, 0] + c * p[:, 1]
+    return torch.stack([x, y, X[:, 2] + p[:, 2]], dim=-1)
+
+
+def test_views_that_agree_about_the_scene_are_consistent_whatever_their_frames():
+    # One scene: label at the world origin, the mode 0.3 m in front of it. Three views of it
+    # from different base frames F (the label and the mode move with the frame), one other
+    # rollout.
+    X_FW = torch.tensor([[0.0, 0.0, 0.0], [1.0, -0.5, 0.7], [-2.0, 0.3, -2.9], [0.4, 0.4, 1.0]])
+    label_W = torch.zeros(4, 3)
+    mode_W = torch.tensor([[0.3, 0.0, 0.1]]).expand(4, 3)
+    poses, means = _se2(X_FW, label_W), _se2(X_FW, mode_W)[:, None]
+    S = torch.full((4, 1, 3, 3), 0.0) + torch.eye(3) * -4.0
+    params = GMMParams(torch.zeros(4, 1), means, S)
+    rollouts = torch.tensor([7, 7, 7, 8])
+    assert float(view_consistency(params, poses, rollouts)) == pytest.approx(0.0, abs=1e-10)
+    assert float(view_pair_gaps_m(params, poses, rollouts).max()) < 1e-5
+    # The third view puts the mode 5 cm further: 2 of its 3 pairs disagree by 5 cm.
+    means[2, 0] = _se2(X_FW[2:3], torch.tensor([[0.35, 0.0, 0.1]]))[0]
+    params = GMMParams(torch.zeros(4, 1), means, S)
+    assert float(view_consistency(params, poses, rollouts)) == pytest.approx(2 / 3 * 0.05**2, rel=1e-4)
+    gaps = view_pair_gaps_m(params, poses, rollouts)
+    assert sorted(gaps.tolist()) == pytest.approx([0.0, 0.05, 0.05], abs=1e-5)
+    # No pair (all rollouts distinct): no term.
+    assert float(view_consistency(params, poses, torch.arange(4))) == 0.0
+
+
+def test_view_consistency_enters_the_loss_only_with_its_coefficient():
+    p, poses = _params(k=2)
+    rollouts = torch.tensor([0, 0, 1, 1])
+    plain, terms = n2m_loss(p, poses, ZERO, rollouts)
+    assert "view_consistency" in terms and float(terms["view_consistency"]) > 0
+    total, _ = n2m_loss(p, poses, dataclasses.replace(ZERO, view_consistency=2.0), rollouts)
+    torch.testing.assert_close(total, plain + 2.0 * terms["view_consistency"])
+    with pytest.raises(ValueError, match="rollout ids"):
+        n2m_loss(p, poses, dataclasses.replace(ZERO, view_consistency=1.0))
