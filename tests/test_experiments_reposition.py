@@ -131,14 +131,21 @@ def _columns(calls):
     return fake
 
 
-def test_a_retrained_checkpoint_reruns_its_column_alone(tmp_path, monkeypatch):
+@pytest.fixture
+def n2m_run(tmp_path, monkeypatch):
+    """Fake trials recording their columns, a fake N2M checkpoint file, the run's kwargs."""
     calls = []
     monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
     monkeypatch.setattr(reposition, "_predictor", lambda *a, **k: None)  # no real network
     checkpoint = tmp_path / "n2m.pt"
     checkpoint.write_bytes(b"first")
     out = tmp_path / "r.json"
-    kwargs = {"workers": 1, "output": out, "checkpoint": str(checkpoint)}
+    return calls, checkpoint, {"workers": 1, "output": out, "checkpoint": str(checkpoint)}
+
+
+def test_a_retrained_checkpoint_reruns_its_column_alone(n2m_run):
+    calls, checkpoint, kwargs = n2m_run
+    out = kwargs["output"]
     reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", **kwargs)
     assert calls == [(0, ("n2m", "oracle")), (1, ("n2m", "oracle"))]
     first = json.loads(out.read_text())
@@ -155,14 +162,9 @@ def test_a_retrained_checkpoint_reruns_its_column_alone(tmp_path, monkeypatch):
     assert result["commands"] == ["c3"]  # the earlier calls gave no command
 
 
-def test_a_new_inference_version_reruns_the_n2m_column_alone(tmp_path, monkeypatch):
-    calls = []
-    monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
-    monkeypatch.setattr(reposition, "_predictor", lambda *a, **k: None)  # no real network
-    checkpoint = tmp_path / "n2m.pt"
-    checkpoint.write_bytes(b"weights")
-    out = tmp_path / "r.json"
-    kwargs = {"workers": 1, "output": out, "checkpoint": str(checkpoint)}
+def test_a_new_inference_version_reruns_the_n2m_column_alone(n2m_run, monkeypatch):
+    calls, _, kwargs = n2m_run
+    out = kwargs["output"]
     reposition.run("pick", ["n2m", "oracle"], 2, 5, "expert", **kwargs)
     assert json.loads(out.read_text())["params"]["n2m_inference"] == reposition.INFERENCE_VERSION
     calls.clear()

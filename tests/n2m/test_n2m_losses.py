@@ -138,7 +138,9 @@ def test_views_that_agree_about_the_scene_are_consistent_whatever_their_frames()
     # The third view puts the mode 5 cm further: 2 of its 3 pairs disagree by 5 cm.
     means[2, 0] = _se2(X_FW[2:3], torch.tensor([[0.35, 0.0, 0.1]]))[0]
     params = GMMParams(torch.zeros(4, 1), means, S)
-    assert float(view_consistency(params, poses, rollouts)) == pytest.approx(2 / 3 * 0.05**2, rel=1e-4)
+    assert float(view_consistency(params, poses, rollouts)) == pytest.approx(
+        2 / 3 * 0.05**2, rel=1e-4
+    )
     gaps = view_pair_gaps_m(params, poses, rollouts)
     assert sorted(gaps.tolist()) == pytest.approx([0.0, 0.05, 0.05], abs=1e-5)
     # No pair (all rollouts distinct): no term.
