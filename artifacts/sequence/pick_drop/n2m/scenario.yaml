@@ -235,12 +235,14 @@ sequence:
       checkpoint: artifacts/checkpoints/pick.pt
       num_samples: 100
       seed: 0
+      num_draws: 1
     policy: ''
   - task: drop
     predictor:
       checkpoint: artifacts/checkpoints/drop.pt
       num_samples: 100
       seed: 0
+      num_draws: 1
     policy: ''
   start_area_m: [-2.2, -1.0, -1.5, 1.5]
   navigate_timeout_s: 30.0
