@@ -316,7 +316,8 @@ class GMMHead(nn.Module):
         with _no_autocast(hidden.device):
             # The output layer runs in fp32 even under bf16 autocast: its means are metres in
             # the base frame, and bf16's 8-bit mantissa would round them to 1.6 cm steps at
-            # 2–4 m (measured: the capture-shift check's median moves were whole steps).
+            # 2–4 m (the capture-shift probe's moves came out in whole steps; removing the
+            # rounding left their size unchanged: it was not the cause of the shift).
             raw = self.out(hidden.float())
             raw = raw.reshape(raw.shape[0], self.config.num_components, -1)
             logits, means, s_raw = raw[..., 0], raw[..., 1:4], raw[..., 4:]

@@ -13,8 +13,10 @@
 2. **forward** — FPS + kNN grouping and the network (bf16 autocast). With `num_draws` > 1
    the filter draws that many point sets from the same voxels and the network runs on them
    as one batch; their mixtures are averaged component by component
-   (`GMMParams.average_over_batch`): test-time averaging over the point draw, which removes
-   most of the prediction's dependence on which voxels happened to be drawn.
+   (`GMMParams.average_over_batch`): test-time averaging over the point draw. Measured on
+   pick's held-out scenes it barely steadies the prediction against the capture pose (the
+   capture-shift median 0.050 m at 1 draw, 0.044 m at 2, 0.043 m at 4) for 1.6× / 2.7× the
+   forward time, so the default is 1.
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density; all
    mapped to world.
