@@ -170,6 +170,14 @@ class GMMParams:
         m = torch.gather(self.means, 1, order.unsqueeze(-1).expand(-1, -1, POSE_DIM))
         return torch.cat([m[..., :2], wrap_angle(m[..., 2:])], dim=-1)
 
+    def widened(self, sigma_scale: float) -> GMMParams:
+        """The same mixture with every Σ scaled by `sigma_scale`² (S + 2 log(scale)·I)."""
+        if sigma_scale == 1.0:
+            return self
+        eye = torch.eye(POSE_DIM, dtype=self.S.dtype, device=self.S.device)
+        S = self.S + 2.0 * math.log(sigma_scale) * eye
+        return GMMParams(self.log_weights, self.means, S, self.wrap_copies)
+
     def average_over_batch(self) -> GMMParams:
         """The batch's B mixtures averaged, component by component, into a batch of one.
 

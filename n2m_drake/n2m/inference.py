@@ -18,8 +18,12 @@
    capture-shift median 0.050 m at 1 draw, 0.044 m at 2, 0.043 m at 4) for 1.6× / 2.7× the
    forward time, so the default is 1.
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
-   mean is free) `num_samples` draws from the mixture ordered by decreasing density; all
-   mapped to world.
+   mean is free) `num_samples` draws from the mixture ordered by decreasing density, then
+   (only when none of those is free either) a round of `num_samples` draws from the mixture
+   widened by each of `fallback_sigma_scales` in turn, again by decreasing density under
+   the mixture itself; all mapped to world. The widened round is for a mode that sits in an
+   obstacle's clearance with a narrow spread (seen on drop: the mode 0.2 m inside the bin's
+   clearance, σ ≈ 0.1 m, none of 100 draws free; at 2σ 15–20 % of the draws were free).
 4. **footprint** — the first candidate whose base rectangle is free in the 2 cm occupancy
    grid of the observation cloud (its points 5 cm – 2 m above the floor) is returned. When none is
    free the result says so (`collision_free=False`, pose = the best mode mean).
@@ -46,8 +50,8 @@ from n2m_drake.perception.occupancy import Footprint, FootprintChecker, Occupanc
 
 # Bumped whenever the same checkpoint and input give other poses (results keyed by it, e.g.
 # `experiments.reposition`'s N2M column, are then run again). 2: the head's output layer in
-# fp32 under bf16 autocast.
-INFERENCE_VERSION = 2
+# fp32 under bf16 autocast; 3: a round of widened draws when no candidate is free.
+INFERENCE_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -63,7 +67,9 @@ class InferenceConfig:
             points), about as many as Open3D's 4-neighbour 3σ statistical rule, at a fifth of
             the cost.
         num_points: points fed to the network (`AugmentConfig.num_points`).
-        num_samples: mixture draws after the mode means.
+        num_samples: mixture draws after the mode means (and per fallback round).
+        fallback_sigma_scales: σ multipliers of the extra rounds of draws made while no
+            candidate is free (Σ scaled by their squares; empty: none).
         occupancy_resolution_m, occupancy_min_height_m, occupancy_max_height_m: the grid the
             footprint is checked against.
         bf16: run the network under bf16 autocast; by default only where the CPU runs bf16
@@ -81,6 +87,7 @@ class InferenceConfig:
     outlier_min_neighbors: int = 2
     num_points: int = 8192
     num_samples: int = 100
+    fallback_sigma_scales: tuple[float, ...] = (2.0,)
     occupancy_resolution_m: float = 0.02
     occupancy_min_height_m: float = 0.05
     occupancy_max_height_m: float = 2.0
@@ -115,7 +122,8 @@ class InferenceResult:
         weights, means_W, covariances: the mixture (K,), (K, 3) in world, (K, 3, 3) in the
             base frame's axes (θ unchanged by the frame change).
         candidates_W: the candidates generated, in world, in the order tried: the K mode means,
-            followed by the num_samples draws when no mean was free.
+            followed by the num_samples draws when no mean was free, and by each fallback
+            round's draws while none was free.
         timing_ms: filter / forward / sampling / footprint / total wall times.
         mixture: the network's GMMParams (batch of 1) in the observation's base frame.
     """
@@ -285,18 +293,24 @@ class N2MInference:
         sampling_s = t3 - t2
         free = self._free(cloud_W, modes_W)
         footprint_s = time.perf_counter() - t3
-        if not free.any() and c.num_samples > 0:
-            # No mode mean is free: N samples, by decreasing density, after the means.
-            t4 = time.perf_counter()
+        if c.num_samples > 0:
+            # While nothing is free: N samples by decreasing density, first from the mixture,
+            # then from it widened by each fallback scale.
             generator = torch.Generator().manual_seed(c.seed)
-            samples = params.sample(c.num_samples, generator)
-            density = params.log_prob(samples)[0].numpy()
-            samples_B = samples[0].numpy().astype(np.float64)[np.argsort(-density, kind="stable")]
-            candidates_W = np.concatenate([modes_W, se2_compose(X_WB, samples_B)])
-            t5 = time.perf_counter()
-            free = self._free(cloud_W, candidates_W)
-            sampling_s += t5 - t4
-            footprint_s += time.perf_counter() - t5
+            for scale in (1.0, *c.fallback_sigma_scales):
+                if free.any():
+                    break
+                t4 = time.perf_counter()
+                samples = params.widened(scale).sample(c.num_samples, generator)
+                density = params.log_prob(samples)[0].numpy()
+                order_by_density = np.argsort(-density, kind="stable")
+                samples_B = samples[0].numpy().astype(np.float64)[order_by_density]
+                round_W = se2_compose(X_WB, samples_B)
+                t5 = time.perf_counter()
+                candidates_W = np.concatenate([candidates_W, round_W])
+                free = np.concatenate([free, self._free(cloud_W, round_W)])
+                sampling_s += t5 - t4
+                footprint_s += time.perf_counter() - t5
         index = int(np.argmax(free)) if free.any() else None
         order = params.mode_order()[0].numpy()
         means_W = se2_compose(X_WB, params.means[0].numpy().astype(np.float64))

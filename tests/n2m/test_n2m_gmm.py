@@ -195,3 +195,13 @@ def test_head_output_layer_is_not_rounded_to_bf16_under_autocast():
         p = head(feats)
     torch.testing.assert_close(p.means, head.out(hidden.float())[:, None, 1:4])
     assert torch.any(p.means != p.means.bfloat16().float())
+
+
+def test_widened_scales_every_covariance_by_the_square():
+    params = GMMParams.from_weights(
+        torch.tensor([[0.3, 0.7]]), torch.randn(1, 2, 3), torch.randn(1, 2, 3, 3) * 0.0 - 2.0
+    )
+    wide = params.widened(3.0)
+    torch.testing.assert_close(wide.covariances(), 9.0 * params.covariances())
+    torch.testing.assert_close(wide.means, params.means)
+    assert params.widened(1.0) is params

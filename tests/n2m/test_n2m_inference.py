@@ -74,7 +74,23 @@ def test_no_free_candidate_is_reported(scene):
     inference = N2MInference(model_aiming_at([0.0, 0.0, 0.0]), InferenceConfig(num_points=2048))
     result = inference.predict(blocked, X_WB)
     assert not result.collision_free
-    assert result.candidates_tried == len(result.candidates_W) == 1 + 100
+    assert result.candidates_tried == len(result.candidates_W) == 1 + 100 + 100  # + 2σ round
+
+
+def test_a_widened_round_finds_a_free_pose_when_the_narrow_mixture_has_none(scene):
+    cloud, *_ = scene
+    # The mode under the table (world x ≈ 2.0) with σ = 2 cm: no mixture draw is free.
+    model = model_aiming_at([0.7, 0.0, 0.0])
+    model.head.s0_diag.copy_(torch.log(torch.tensor([0.02, 0.02, 0.02]) ** 2))
+    narrow = InferenceConfig(num_points=2048, fallback_sigma_scales=())
+    assert not N2MInference(model, narrow).predict(cloud, X_WB).collision_free
+    wide = dataclasses.replace(narrow, fallback_sigma_scales=(2.0, 40.0))
+    result = N2MInference(model, wide).predict(cloud, X_WB)
+    assert result.collision_free and independent_free(cloud, result.X_WB)
+    # found in the 40× round, after the mode, the narrow round and the 2× round
+    assert result.candidates_tried > 1 + 100 + 100 and len(result.candidates_W) == 1 + 3 * 100
+    for pose in result.candidates_W[: result.candidates_tried - 1]:
+        assert not independent_free(cloud, pose)
 
 
 def test_same_input_same_pose_and_empty_cloud_error(scene):
