@@ -164,9 +164,10 @@ class GMMParams:
         """(B, K) component indices by decreasing weight."""
         return torch.argsort(self.log_weights, dim=-1, descending=True, stable=True)
 
-    def mode_means(self) -> Tensor:
-        """(B, K, 3) component means ordered by decreasing weight, θ wrapped to (−π, π]."""
-        order = self.mode_order()
+    def mode_means(self, order: Tensor | np.ndarray | None = None) -> Tensor:
+        """(B, K, 3) component means ordered by decreasing weight (`order`: `mode_order()`,
+        when the caller has it already), θ wrapped to (−π, π]."""
+        order = self.mode_order() if order is None else torch.as_tensor(order)
         m = torch.gather(self.means, 1, order.unsqueeze(-1).expand(-1, -1, POSE_DIM))
         return torch.cat([m[..., :2], wrap_angle(m[..., 2:])], dim=-1)
 

@@ -154,6 +154,13 @@ def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
     return np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
 
 
+def _expm_symmetric(S: np.ndarray) -> np.ndarray:
+    """expm of symmetric matrices (..., n, n) through their eigendecomposition: Σ = V e^Λ Vᵀ
+    (float64; ~20× cheaper than `torch.linalg.matrix_exp` on a few 3 × 3 matrices)."""
+    eigenvalues, V = np.linalg.eigh(S)
+    return (V * np.exp(eigenvalues)[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
 def _for_inference(model: N2MNet, bf16: bool) -> N2MNet:
     """An eval-mode copy of `model`; for bf16 autocast, with the Linear layers' weights stored
     in bf16. Autocast casts them to bf16 on every call anyway (the same values), so the
@@ -287,7 +294,8 @@ class N2MInference:
         if len(points) > 1:
             params = params.average_over_batch()
         t2 = time.perf_counter()
-        modes_W = se2_compose(X_WB, params.mode_means()[0].numpy().astype(np.float64))
+        order = params.mode_order()[0].numpy()
+        modes_W = se2_compose(X_WB, params.mode_means(order[None])[0].numpy().astype(np.float64))
         candidates_W = modes_W
         t3 = time.perf_counter()
         sampling_s = t3 - t2
@@ -312,7 +320,6 @@ class N2MInference:
                 sampling_s += t5 - t4
                 footprint_s += time.perf_counter() - t5
         index = int(np.argmax(free)) if free.any() else None
-        order = params.mode_order()[0].numpy()
         means_W = se2_compose(X_WB, params.means[0].numpy().astype(np.float64))
         return InferenceResult(
             X_WB=candidates_W[index if index is not None else 0].copy(),
@@ -320,7 +327,7 @@ class N2MInference:
             candidates_tried=len(candidates_W) if index is None else index + 1,
             weights=params.weights[0].numpy()[order],
             means_W=means_W[order],
-            covariances=params.covariances()[0].numpy()[order],
+            covariances=_expm_symmetric(params.S[0].double().numpy())[order],
             candidates_W=candidates_W,
             timing_ms={
                 "filter": 1e3 * (t1 - t0),

@@ -267,6 +267,17 @@ def _span_offsets(
     return off_lo, off_hi
 
 
+@functools.lru_cache(maxsize=32)
+def _span_stats(
+    footprint: Footprint, resolution_m: float, num_yaw_bins: int, yaw_margin_m: float
+) -> tuple[int, tuple[int, ...]]:
+    """(largest |cell offset| of any run, cells per bin) of `footprint_spans`; cached for the
+    same reason (N2M inference builds a checker per call)."""
+    spans = footprint_spans(footprint, resolution_m, num_yaw_bins, yaw_margin_m)
+    max_offset = max(int(np.abs(s).max()) for s in spans)
+    return max_offset, tuple(int((s[:, 2] - s[:, 1] + 1).sum()) for s in spans)
+
+
 class FootprintChecker:
     """Footprint-vs-grid collision checks through a per-yaw-bin lookup.
 
@@ -303,10 +314,9 @@ class FootprintChecker:
             raise ValueError(f"yaw_margin_m must be > 0, got {yaw_margin_m}")
         self._centres: np.ndarray | None = None
         self._bin_width_rad = 2.0 * math.pi / self.num_yaw_bins
-        spans = footprint_spans(
+        self.max_offset_cells, offsets_per_bin = _span_stats(
             self.footprint, float(grid.resolution_m), self.num_yaw_bins, float(self.yaw_margin_m)
         )
-        self.max_offset_cells = max(int(np.abs(s).max()) for s in spans)
         # Pad the grid by 2 × the reach, filled with the unknown value: a pose whose cell is
         # within `reach` of the grid then sees only padded cells; one farther away sees only
         # unknown cells, which needs no lookup.
@@ -328,7 +338,7 @@ class FootprintChecker:
         # Per-bin row views: indexing a list is cheaper than slicing a 2D array per call.
         self._off_lo_rows = list(self._off_lo)
         self._off_hi_rows = list(self._off_hi)
-        self._offsets_per_bin = [int((s[:, 2] - s[:, 1] + 1).sum()) for s in spans]
+        self._offsets_per_bin = offsets_per_bin
 
     @property
     def conservatism_bound_m(self) -> float:

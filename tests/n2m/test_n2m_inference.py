@@ -49,6 +49,17 @@ def test_mode_mean_first_when_free(scene):
     assert set(result.timing_ms) == {"filter", "forward", "sampling", "footprint", "total"}
 
 
+def test_reported_covariances_are_the_mixtures_in_mode_order(scene):
+    cloud, *_ = scene
+    model = build_model(dataclasses.replace(CONFIG, head=GMMHeadConfig(num_components=2)), seed=3)
+    result = N2MInference(model, InferenceConfig(num_points=2048)).predict(cloud, X_WB)
+    order = result.mixture.mode_order()[0].numpy()
+    expected = torch.linalg.matrix_exp(result.mixture.S[0].double()).numpy()[order]  # expm(S)
+    np.testing.assert_allclose(result.covariances, expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(result.weights, result.mixture.weights[0].numpy()[order])
+    assert result.weights[0] >= result.weights[1]
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_sampler_never_returns_a_colliding_footprint(scene, seed):
     cloud, *_ = scene
