@@ -26,3 +26,9 @@ directives:
     X_PC: {translation: [-0.075, -1.10, 0.0]}
 randomization:
 - {model: cabinet, x_m: [-0.1, 0.1], y_m: [-0.2, 0.2], yaw_deg: [-10, 10]}
+# Furniture colours, drawn only when the scenario sets appearance_seed (the generalization
+# study, n2m_drake.scene); without it every model keeps its own colours.
+appearance:
+- {model: cabinet}
+- {model: counter}
+- {model: room}

@@ -20,3 +20,8 @@ directives:
     X_PC: {translation: [1.00, 0.0, 0.0], rotation: !Rpy {deg: [0, 0, 180]}}
 randomization:
 - {model: drawer_unit, x_m: [-0.1, 0.1], y_m: [-0.2, 0.2], yaw_deg: [-10, 10]}
+# Furniture colours, drawn only when the scenario sets appearance_seed (the generalization
+# study, n2m_drake.scene); without it every model keeps its own colours.
+appearance:
+- {model: drawer_unit}
+- {model: room}

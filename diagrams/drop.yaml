@@ -26,3 +26,8 @@ randomization:
 # Bin x in [0.65, 2.0] m, y in [-1.8, 0.3] m: contains diagrams/pick_drop.yaml's bin placements
 # ([1.0, 2.0] x [-1.8, -1.2], yaw 180 ± 30°), so the drop policy and N2M train on those layouts.
 - {model: trash_bin, x_m: [-0.15, 1.2], y_m: [-1.8, 0.3], yaw_deg: [-30, 30]}
+# Furniture colours, drawn only when the scenario sets appearance_seed (the generalization
+# study, n2m_drake.scene); without it every model keeps its own colours.
+appearance:
+- {model: trash_bin}
+- {model: room}

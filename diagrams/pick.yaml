@@ -29,3 +29,8 @@ randomization:
 # A 0.3 x 0.8 m band near the table's front edge (the top frame's +x faces the
 # robot): the reference pose, 0.55 m in front of the box, stays clear of the table.
 - {model: chip_box, x_m: [0.0, 0.20], y_m: [-0.4, 0.4], yaw_deg: [-30, 30]}
+# Furniture colours, drawn only when the scenario sets appearance_seed (the generalization
+# study, n2m_drake.scene); without it every model keeps its own colours.
+appearance:
+- {model: table}
+- {model: room}

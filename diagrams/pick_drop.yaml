@@ -44,3 +44,9 @@ sequence:
   # The robot starts anywhere on the far side of the 3 x 5 m layout.
   start_area_m: [-2.2, -1.0, -1.5, 1.5]
 planner: {algorithm: RRTConnect, drive: holonomic}
+# Furniture colours, drawn only when the scenario sets appearance_seed (the generalization
+# study, n2m_drake.scene); without it every model keeps its own colours.
+appearance:
+- {model: table}
+- {model: trash_bin}
+- {model: room}

@@ -125,6 +125,24 @@ class PoseRandomization:
 
 
 @dataclass
+class AppearanceRandomization:
+    """Seeded colours of one scene model (`n2m_drake.scene.apply_appearance`): each distinct
+    diffuse colour of the model's visual geometries is replaced by one drawn uniformly in
+    HSV within these ranges (parts that shared a colour keep sharing one). Only drawn when
+    ``Scenario.appearance_seed`` is set; otherwise the model keeps its own colours.
+
+    Attributes:
+        model: model instance name as used in the scene directives.
+        hue, saturation, value: [low, high] ranges, in [0, 1] (hue wraps).
+    """
+
+    model: str = ""
+    hue: list[float] = field(default_factory=lambda: [0.0, 1.0])
+    saturation: list[float] = field(default_factory=lambda: [0.0, 0.7])
+    value: list[float] = field(default_factory=lambda: [0.25, 0.95])
+
+
+@dataclass
 class PerceptionConfig:
     """How the station builds the scene cloud S (`Station.capture_stitched_cloud`).
 
@@ -152,7 +170,12 @@ class Scenario:
         seed: seeds every random draw of the run (scene randomization included).
         directives: the scene (room, furniture, objects) as Drake model
             directives; the robot is added by the station from ``robot``.
-        randomization: seeded pose perturbations of scene models.
+        randomization: seeded pose perturbations of scene models (the layout).
+        layout_seed: seeds the layout instead of ``seed`` (None: ``seed``), so a layout can
+            be kept while everything else of a trial changes.
+        appearance: seeded colours of scene models, drawn only with ``appearance_seed``.
+        appearance_seed: seeds the colours of ``appearance``'s models (None: their own
+            colours, unchanged).
         plant_config: Drake's MultibodyPlantConfig (time step, contact model).
         robot: the mobile manipulator.
         head_camera: Drake's CameraConfig of the RGB-D head camera; ``X_PB`` is
@@ -176,6 +199,9 @@ class Scenario:
     seed: int = 0
     directives: list[ModelDirective] = field(default_factory=list)
     randomization: list[PoseRandomization] = field(default_factory=list)
+    layout_seed: int | None = None
+    appearance: list[AppearanceRandomization] = field(default_factory=list)
+    appearance_seed: int | None = None
     plant_config: MultibodyPlantConfig = field(default_factory=lambda: default_plant_config())
     robot: RobotConfig = field(default_factory=RobotConfig)
     head_camera: CameraConfig = field(default_factory=lambda: default_head_camera())
@@ -495,3 +521,13 @@ def validate_scenario(scenario: Scenario) -> None:
             lo_hi = getattr(r, attr)
             if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
                 fail(f"randomization[{i}].{attr}", f"expected [low, high], got {lo_hi}")
+    for i, a in enumerate(scenario.appearance):
+        if a.model not in model_names:
+            fail(
+                f"appearance[{i}].model",
+                f"no scene model named {a.model!r} (scene models: {sorted(model_names)})",
+            )
+        for attr in ("hue", "saturation", "value"):
+            lo_hi = getattr(a, attr)
+            if len(lo_hi) != 2 or not 0.0 <= lo_hi[0] <= lo_hi[1] <= 1.0:
+                fail(f"appearance[{i}].{attr}", f"expected [low, high] in [0, 1], got {lo_hi}")

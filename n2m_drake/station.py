@@ -40,7 +40,6 @@ port                            dir   value
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,7 +51,7 @@ from pydrake.geometry import (
     MeshcatVisualizerParams,
     Role,
 )
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
 from pydrake.multibody.plant import (
@@ -71,7 +70,8 @@ from n2m_drake.perception.cameras import add_rgbd_sensor, robot_render_labels
 from n2m_drake.perception.cloud import DepthView, PointCloudXYZRGB
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
 from n2m_drake.perception.stitch import capture_yaws, stitch
-from n2m_drake.scenario import PoseRandomization, Scenario
+from n2m_drake.scenario import Scenario
+from n2m_drake.scene import apply_appearance, layout_rng, randomize_directives
 
 BASE_INSTANCE = "mobile_base"
 ARM_INSTANCE = "panda"
@@ -79,7 +79,6 @@ BASE_JOINTS = ("base_x", "base_y", "base_theta")
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 # Independent random streams derived from the scenario seed.
-SCENE_STREAM = 1
 
 
 @dataclass
@@ -101,6 +100,7 @@ class Station:
     X_BC: RigidTransform  # depth camera in the camera body frame
     depth_range_m: tuple[float, float] = (0.1, 6.0)  # the head camera's (near, far)
     scene_offsets: dict[str, list[float]] = field(default_factory=dict)
+    scene_appearance: dict[str, dict] = field(default_factory=dict)
     meshcat: Meshcat | None = None
     visualizer: MeshcatVisualizer | None = None
 
@@ -190,54 +190,6 @@ class Station:
 
 
 # -----------------------------------------------------------------------------
-# Scene randomization (plain functions over directives; unit-testable).
-
-
-def _perturb(X: RigidTransform, dx: float, dy: float, dyaw: float) -> RigidTransform:
-    R = RotationMatrix.MakeZRotation(dyaw) @ X.rotation()
-    return RigidTransform(R, X.translation() + np.array([dx, dy, 0.0]))
-
-
-def _set_schema_transform(schema_transform, X: RigidTransform) -> None:
-    schema_transform.translation = X.translation()
-    schema_transform.set_rotation_rpy_deg(np.degrees(RollPitchYaw(X.rotation()).vector()))
-
-
-def randomize_directives(directives, randomizations: list[PoseRandomization], rng):
-    """Returns (perturbed copy of ``directives``, {model: [dx, dy, dyaw_rad]}).
-
-    Each randomization perturbs the model's weld (``add_weld`` whose child is
-    in the model) or its ``default_free_body_pose`` entries. The input list is
-    never modified.
-    """
-    directives = [copy.deepcopy(d) for d in directives]
-    offsets = {}
-    for r in randomizations:
-        dx = rng.uniform(*r.x_m)
-        dy = rng.uniform(*r.y_m)
-        dyaw = np.radians(rng.uniform(*r.yaw_deg))
-        offsets[r.model] = [float(dx), float(dy), float(dyaw)]
-        touched = False
-        for d in directives:
-            if d.add_weld and d.add_weld.child.split("::")[0] == r.model:
-                X = d.add_weld.X_PC.GetDeterministicValue()
-                _set_schema_transform(d.add_weld.X_PC, _perturb(X, dx, dy, dyaw))
-                touched = True
-            if d.add_model and d.add_model.name == r.model:
-                for pose in d.add_model.default_free_body_pose.values():
-                    _set_schema_transform(
-                        pose, _perturb(pose.GetDeterministicValue(), dx, dy, dyaw)
-                    )
-                    touched = True
-        if not touched:
-            raise ValueError(
-                f"randomization of {r.model!r}: the model has neither a weld nor a "
-                "default_free_body_pose to perturb"
-            )
-    return directives, offsets
-
-
-# -----------------------------------------------------------------------------
 # The builder.
 
 
@@ -299,8 +251,9 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
     )
 
     # Scene, with seeded randomization.
-    rng = np.random.default_rng([scenario.seed, SCENE_STREAM])
-    directives, offsets = randomize_directives(scenario.directives, scenario.randomization, rng)
+    directives, offsets = randomize_directives(
+        scenario.directives, scenario.randomization, layout_rng(scenario)
+    )
     ProcessModelDirectives(ModelDirectives(directives=directives), parser)
 
     for instance in (base_instance, arm_instance):
@@ -316,6 +269,7 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
     )
     plant.Finalize()
     _filter_mount_collisions(plant, scene_graph, base_instance, arm_instance)
+    appearance = apply_appearance(plant, scene_graph, scenario)
 
     # Default (initial) configuration.
     for name, value in zip(BASE_JOINTS, robot.base.start_pose, strict=True):
@@ -433,6 +387,7 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
             depth_camera.depth_range().max_depth(),
         ),
         scene_offsets=offsets,
+        scene_appearance=appearance,
         meshcat=meshcat,
         visualizer=visualizer,
     )

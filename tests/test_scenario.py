@@ -48,6 +48,8 @@ def test_round_trip_through_yaml():
         ("{perception: {stitch_voxel_m: -1}}", "perception.stitch_voxel_m"),
         ("{robot: {arm: {home_q: [0, 0, 0]}}}", "robot.arm.home_q"),
         ("{randomization: [{model: nothing}]}", "randomization[0].model"),
+        ("{appearance: [{model: nothing}]}", "appearance[0].model"),
+        ("{appearance: [{model: table, value: [0.5, 1.5]}]}", "appearance[0].value"),
         ("{robot: {base_model: package://n2m_models/robot/missing.sdf}}", "robot.base_model"),
         (
             "{directives: [{add_model: {name: x, file: package://n2m_models/nope.sdf}}]}",

@@ -60,9 +60,10 @@ class Task(ABC):
         """The task's scenario with ``seed`` (and optional YAML overrides).
 
         ``layout`` names another scenario of ``diagrams/`` that runs this task — a sequence
-        with it as a stage, e.g. ``pick_drop`` for drop — whose scene (directives and
-        randomization) replaces the task's own; the robot, cameras and everything else stay
-        the task's. So a model is trained or evaluated in the layouts a sequence uses.
+        with it as a stage, e.g. ``pick_drop`` for drop — whose scene (directives,
+        randomization and appearance) replaces the task's own; the robot, cameras and
+        everything else stay the task's. So a model is trained or evaluated in the layouts
+        a sequence uses.
         ``overrides`` and a layout together are refused (which scene would win is unclear).
         """
         scenario = load_scenario(filename=DIAGRAMS_DIR / f"{self.name}.yaml", data=overrides)
@@ -76,6 +77,7 @@ class Task(ABC):
                     "must be a scenario whose task is this one or has it as a stage"
                 )
             scenario.directives, scenario.randomization = scene.directives, scene.randomization
+            scenario.appearance = scene.appearance
         scenario.seed = int(seed)
         return scenario
 
