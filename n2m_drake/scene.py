@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import colorsys
 import copy
+from dataclasses import dataclass
 
 import numpy as np
 from pydrake.geometry import PerceptionProperties, Rgba, Role, RoleAssign
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
+from n2m_drake.cli import UserError
 from n2m_drake.scenario import AppearanceRandomization, PoseRandomization, Scenario
 
 LAYOUT_STREAM = 1  # the stream the layout has always been drawn from (kept: same scenes)
@@ -140,3 +142,71 @@ def apply_appearance(plant, scene_graph, scenario: Scenario) -> dict[str, dict]:
 
 def _hex(rgb) -> str:
     return "#" + "".join(f"{int(round(255 * c)):02x}" for c in rgb)
+
+
+# What a scene group varies from scene to scene (the paper's Q3 groups): the layout (colours
+# fixed: the models' own) or the appearance (layout fixed at a given layout seed).
+VARY = ("layout", "appearance")
+
+
+def scene_overrides(vary: str, scene: int | None, layout_seed: int | None = None) -> str | None:
+    """Scenario overrides (YAML text for `Task.scenario`) of scene `scene` of a group that
+    varies `vary`: ``layout`` — the layout of seed `scene` (None: the trial's own seed, no
+    override), the models' own colours; ``appearance`` — the layout of `layout_seed`, the
+    colours of seed `scene`."""
+    if vary == "layout":
+        if layout_seed is not None:
+            raise ValueError("a group that varies the layout takes no fixed layout seed")
+        return None if scene is None else f"{{layout_seed: {int(scene)}}}"
+    if vary == "appearance":
+        if layout_seed is None or scene is None:
+            raise ValueError("a group that varies the appearance needs a layout seed and a scene")
+        return f"{{layout_seed: {int(layout_seed)}, appearance_seed: {int(scene)}}}"
+    raise ValueError(f"vary must be one of {VARY}, not {vary!r}")
+
+
+@dataclass(frozen=True)
+class SceneGroup:
+    """Scenes that differ in `vary` only (`n2m_drake.scene.scene_overrides`).
+
+    Attributes:
+        vary: ``layout`` or ``appearance``.
+        layout_seed: the fixed layout of an ``appearance`` group.
+        count: scenes collected one after the other (None: every trial its own scene).
+        per_scene: successful rollouts per scene (with `count`).
+    """
+
+    vary: str = "layout"
+    layout_seed: int | None = None
+    count: int | None = None
+    per_scene: int | None = None
+
+    def __post_init__(self):
+        if self.vary not in VARY:
+            raise UserError(f"--vary must be one of {VARY}, not {self.vary!r}")
+        if (self.vary == "appearance") != (self.layout_seed is not None):
+            raise UserError("--vary appearance needs --layout_seed (and only it takes one)")
+        if (self.count is None) != (self.per_scene is None):
+            raise UserError("a scene group needs both a scene count and successes per scene")
+
+    def scene_of(self, successes_per_scene: dict[int, int]) -> int | None:
+        """The scene the next trial is for: the first that still lacks successes (None
+        without scenes; `count` when every scene has its share)."""
+        if self.count is None:
+            return None
+        for k in range(self.count):
+            if successes_per_scene.get(k, 0) < self.per_scene:
+                return k
+        return self.count
+
+    def overrides(self, scene: int | None, trial_seed: int) -> str | None:
+        if self.count is None:  # every trial its own scene
+            return (
+                None
+                if self.vary == "layout"
+                else scene_overrides("appearance", trial_seed, self.layout_seed)
+            )
+        return scene_overrides(self.vary, scene, self.layout_seed)
+
+    def params(self) -> dict:
+        return {k: v for k, v in vars(self).items() if v is not None}

@@ -136,7 +136,7 @@ def n2m_run(tmp_path, monkeypatch):
     """Fake trials recording their columns, a fake N2M checkpoint file, the run's kwargs."""
     calls = []
     monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
-    monkeypatch.setattr(reposition, "_predictor", lambda *a, **k: None)  # no real network
+    monkeypatch.setattr(reposition, "trial_predictor", lambda *a, **k: None)  # no real network
     checkpoint = tmp_path / "n2m.pt"
     checkpoint.write_bytes(b"first")
     out = tmp_path / "r.json"

@@ -26,7 +26,7 @@ from n2m_drake.n2m.data.augment import (
     sample_viewpoints,
     select_viewpoints,
 )
-from n2m_drake.n2m.data.collect import capture_scene
+from n2m_drake.n2m.data.capture import capture_scene
 from n2m_drake.n2m.data.render import SceneRenderer
 from n2m_drake.n2m.fitting import Batch, TrainConfig, fit
 from n2m_drake.n2m.grouping import group_batch

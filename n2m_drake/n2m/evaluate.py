@@ -161,7 +161,11 @@ def evaluate(
         # The rollout's own scene (same seed and layout: scene and task state), the robot at
         # navigation poses around the reference of the label's mode, as the sequence brings it.
         station, _, diagram = build_rollout(
-            task, task.make_expert(None), rollout.seed, layout=rollout.metadata.get("layout")
+            task,
+            task.make_expert(None),
+            rollout.seed,
+            layout=rollout.metadata.get("layout"),
+            overrides=rollout.metadata.get("scene_overrides"),
         )
         context = diagram.CreateDefaultContext()
         place_robot(task, station, context, rollout.X_WB, rollout.seed)

@@ -92,6 +92,7 @@ def _datasets(config: RunConfig, cache_dir: Path) -> tuple[N2MDataset, N2MDatase
         lenient=True,
         cache_dir=cache_dir,
         max_rollouts=config.max_rollouts,
+        max_scenes=config.max_scenes,
         capture_workers=max(1, os.cpu_count() or 1),  # simulator views only; before training
     )
     train = N2MDataset(config.data, split="train", **common)

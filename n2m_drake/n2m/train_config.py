@@ -62,6 +62,8 @@ class RunConfig:
         max_minutes: time budget (None: unbounded).
         num_workers: DataLoader workers (0: load in the main process).
         max_rollouts: use only the first successful rollouts (None: all).
+        max_scenes: use only the rollouts of the first scenes of a scene-group collection
+            (`n2m.data.collect --scenes`), each scene's first share (None: all).
         max_items_per_epoch: cap the items per epoch (None: every kept viewpoint once); each
             epoch then trains on a fresh random subset.
         max_val_items: validate on a fixed, seeded subset of this many validation items
@@ -84,6 +86,7 @@ class RunConfig:
     max_minutes: float | None = DEFAULT_MAX_MINUTES
     num_workers: int = 1
     max_rollouts: int | None = None
+    max_scenes: int | None = None
     max_items_per_epoch: int | None = None
     max_val_items: int | None = 1024
     pretrained: str | None = None
@@ -164,6 +167,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--max_rollouts", type=positive_int, help="use the first N successful rollouts"
     )
     parser.add_argument(
+        "--max_scenes", type=positive_int,
+        help="use the rollouts of the first N scenes of a --scenes collection",
+    )  # fmt: skip
+    parser.add_argument(
         "--items_per_epoch",
         type=positive_int,
         help="random training items per epoch (default: all)",
@@ -232,6 +239,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         max_minutes=budget_minutes(args.max_minutes),
         num_workers=debug.get("num_workers", args.num_workers),
         max_rollouts=debug.get("max_rollouts", args.max_rollouts),
+        max_scenes=args.max_scenes,
         max_items_per_epoch=debug.get("max_items_per_epoch", args.items_per_epoch),
         max_val_items=args.max_val_items if args.max_val_items and args.max_val_items > 0 else None,
         pretrained=args.pretrained,

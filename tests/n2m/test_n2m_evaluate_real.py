@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from n2m_drake.n2m import evaluate as evaluate_module
-from n2m_drake.n2m.data.collect import capture_poses, capture_scene
+from n2m_drake.n2m.data.capture import capture_poses, capture_scene
 from n2m_drake.n2m.data.rollouts import (
     Rollout,
     RolloutWriter,

@@ -16,6 +16,7 @@ from n2m_drake.n2m.data.rollouts import (
 )
 from n2m_drake.policies.trials import PolicySpec
 from n2m_drake.scenario import ScenarioError
+from n2m_drake.scene import SceneGroup
 from n2m_drake.station import build_station
 from n2m_drake.tasks import make_task
 from n2m_drake.tasks.regions import offset_pose, target_in_view
@@ -160,3 +161,63 @@ def test_capture_poses_do_not_depend_on_the_start_pose():
     np.testing.assert_array_equal(drawn[0], drawn[2])
     other = collect_module.capture_poses(station, context, task, seed=6, num=3)
     assert not np.allclose(other, drawn[0])
+
+
+@pytest.fixture
+def fake_scene_trials(monkeypatch, scene_factory):
+    """Trials that succeed unless index % 3 == 1, recording their scene and overrides."""
+    cloud, camera, target, label = scene_factory()
+    seen = []
+
+    def fake(trial):
+        seen.append((trial.index, trial.scene, trial.overrides))
+        rollout = Rollout(
+            trial.index, trial.seed, label, trial.index % 3 != 1,
+            cloud.select(np.arange(0, len(cloud), 50)), camera, target, {"reason": None},
+        )  # fmt: skip
+        name = rollout_filename(trial.index)
+        save_rollout(f"{trial.output_dir}/{name}", rollout)
+        return manifest_entry(rollout, name, {"scene": trial.scene})
+
+    monkeypatch.setattr(collect_module, "run_collect_trial", fake)
+    return seen
+
+
+def test_scene_groups_fill_each_scene_in_turn_and_resume(tmp_path, fake_scene_trials):
+    spec = PolicySpec("expert")
+    group = SceneGroup("appearance", layout_seed=7, count=3, per_scene=2)
+    stats = collect_module.collect("pick", spec, tmp_path, 6, scenes=group, progress=False)
+    assert stats["successes"] == 6
+    assert [(i, k) for i, k, _ in fake_scene_trials] == [
+        (0, 0), (1, 0), (2, 0), (3, 1), (4, 1), (5, 1), (6, 2), (7, 2), (8, 2),
+    ]  # fmt: skip
+    assert {o for _, k, o in fake_scene_trials if k == 1} == {
+        "{layout_seed: 7, appearance_seed: 1}"
+    }
+    manifest = read_manifest(tmp_path)
+    assert manifest["collect"]["scenes"] == {
+        "vary": "appearance", "layout_seed": 7, "count": 3, "per_scene": 2,
+    }  # fmt: skip
+    # Done: a rerun runs nothing; another grouping is refused.
+    collect_module.collect("pick", spec, tmp_path, 6, scenes=group, progress=False)
+    assert len(fake_scene_trials) == 9
+    with pytest.raises(UserError, match="use the same parameters"):
+        other = SceneGroup("layout", count=3, per_scene=2)
+        collect_module.collect("pick", spec, tmp_path, 6, scenes=other, progress=False)
+
+
+def test_scene_group_overrides_and_bad_groups():
+    assert SceneGroup("layout", count=2, per_scene=5).overrides(1, 123) == "{layout_seed: 1}"
+    assert SceneGroup().overrides(None, 123) is None  # every trial its own layout
+    # Without scenes, an appearance group gives each trial its own colours.
+    assert SceneGroup("appearance", 4).overrides(None, 123) == (
+        "{layout_seed: 4, appearance_seed: 123}"
+    )
+    for bad in (
+        dict(vary="appearance"),
+        dict(vary="layout", layout_seed=3),
+        dict(vary="texture"),
+        dict(count=2),
+    ):
+        with pytest.raises(UserError):
+            SceneGroup(**bad)

@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose
-from n2m_drake.n2m.data.dataset import N2MDataset, make_dataloader, split_rollouts
+from n2m_drake.n2m.data.dataset import (
+    N2MDataset,
+    first_scenes,
+    make_dataloader,
+    split_rollouts,
+)
 from n2m_drake.n2m.data.rollouts import (
     RolloutFormatError,
     load_rollout,
@@ -204,3 +209,15 @@ def test_no_viewpoint_augmentation_uses_the_capture_poses(tmp_path, rollout_fact
         N2MDataset(tmp_path / "b", split="all", config=AugmentConfig(num_viewpoints=0))
     with pytest.raises(ValueError, match="num_viewpoints must be >= 0"):
         AugmentConfig(num_viewpoints=-1)
+
+
+def test_first_scenes_takes_each_scenes_share_in_index_order():
+    manifest = {"collect": {"scenes": {"vary": "layout", "count": 3, "per_scene": 2}}}
+    scenes = [0, 0, 1, 0, 1, 1, 2, 2]  # scene 0 got one extra (a trial in flight), 1 too
+    entries = [{"index": i, "scene": k} for i, k in enumerate(scenes)]
+    assert [e["index"] for e in first_scenes(entries, manifest, 2, "d")] == [0, 1, 2, 4]
+    assert len(first_scenes(entries, manifest, 3, "d")) == 6
+    with pytest.raises(ValueError, match="> the 3 scenes"):
+        first_scenes(entries, manifest, 4, "d")
+    with pytest.raises(ValueError, match="collect --scenes"):
+        first_scenes(entries, {"collect": {}}, 1, "d")

@@ -24,6 +24,15 @@ path of a learned-policy checkpoint, loaded and checked before any worker starts
 ``--layouts drop pick_drop`` takes the trials' scenes in turn from those scenarios (a stage's
 task in the full job's layout: `Task.scenario`), so a stage's N2M learns the sequence's
 scenes too; each rollout records its layout, and evaluation rebuilds that scene.
+
+Scene groups (the paper's generalization study, Q3): ``--scenes K`` collects ``--successes``
+/ K successful rollouts in each of K scenes, scene 0 first, then 1, …; a scene is one layout
+and one appearance (`n2m_drake.scene`), which ``--vary`` says how the scenes differ in:
+``layout`` (scene k: the layout of seed k, the models' own colours) or ``appearance`` (every
+scene the layout of ``--layout_seed``, scene k the colours of seed k). Without ``--scenes``,
+``--vary appearance`` gives every trial its own colours (seed: the trial's) in the layout of
+``--layout_seed``. Each rollout records its scene and its scenario overrides; evaluation
+rebuilds that scene, and `n2m.train --max_scenes N` trains on the first N scenes.
 """
 
 from __future__ import annotations
@@ -44,7 +53,7 @@ from n2m_drake.cli import (
     positive_int,
     run_main,
 )
-from n2m_drake.n2m.data.render import CameraModel, planar_to_matrix4
+from n2m_drake.n2m.data.capture import capture_poses, capture_scene
 from n2m_drake.n2m.data.rollouts import (
     Rollout,
     RolloutWriter,
@@ -53,76 +62,13 @@ from n2m_drake.n2m.data.rollouts import (
     rollout_filename,
     save_rollout,
 )
-from n2m_drake.perception.cameras import robot_render_labels
-from n2m_drake.perception.stitch import stitch
-from n2m_drake.policies.rollout import StartPose, place_robot, rollout, task_area_poses
+from n2m_drake.policies.rollout import StartPose, rollout
 from n2m_drake.policies.trials import PolicySpec, check_policy, make_policy, worker_init
 from n2m_drake.pool import run_pool
+from n2m_drake.scene import VARY, SceneGroup
 from n2m_drake.tasks import make_task, task_names
 
-CAPTURE_STREAM = 23
 CAPTURE_MODES = ("task_area", "start")
-
-
-def capture_poses(station, context, task, seed: int, num: int, reference: int = 0) -> np.ndarray:
-    """`num` seeded base poses to capture the scene from, drawn like navigation end poses:
-    uniform in the task area (design §3: 2 × 2 m, ±30°) around reference pose `reference`,
-    the target in view, the robot free of the scene (checked in the simulator's geometry).
-
-    They depend on the scene and the seed only, never on the rollout's start pose (the label):
-    a cloud captured at the label tells the network where it was taken from (point density,
-    the robot's masked shadow) — measured, a 0.3 m capture shift moved the prediction 0.15 m.
-    """
-    rng = np.random.default_rng([seed, CAPTURE_STREAM])
-    return task_area_poses(task, station, context, rng, num, reference, seed=seed)
-
-
-def capture_scene(
-    station, context, task, poses_W: np.ndarray | None = None, seed: int | None = None
-) -> SceneCapture:
-    """S and the camera model; the context is left untouched. S is stitched from the robot's
-    turn-in-place captures at each of `poses_W` (None: at its current pose), with the task
-    state of trial `seed` reset there (`place_robot`: the drop box stays in the hand, never
-    left floating where the start pose held it); the camera model (X_BC, the robot's own
-    pixels) is the current pose's, the same at any base pose."""
-    if poses_W is None:
-        cloud = station.capture_stitched_cloud(context)
-    else:
-        scratch = context.Clone()
-        clouds = []
-        for X_WB in poses_W:
-            place_robot(task, station, scratch, X_WB, seed)
-            clouds.append(station.capture_stitched_cloud(scratch))
-        cloud = stitch(clouds, voxel_size_m=station.scenario.perception.stitch_voxel_m)
-    sensor_context = station.camera.GetMyContextFromRoot(context)
-    X_WC = station.camera.body_pose_in_world_output_port().Eval(sensor_context) @ station.X_BC
-    X_WB = station.base_pose(context)
-    X_BC = np.linalg.solve(planar_to_matrix4(X_WB), X_WC.GetAsMatrix4())
-    labels = np.asarray(station.camera.label_image_output_port().Eval(sensor_context).data)
-    robot = robot_render_labels(
-        station.plant, station.scene_graph, (station.base_instance, station.arm_instance)
-    )
-    config = station.scenario.head_camera
-    camera = CameraModel(
-        intrinsics=station.intrinsics,
-        X_BC=X_BC,
-        z_near_m=float(config.z_near),
-        z_far_m=float(config.z_far),
-        robot_mask=np.isin(labels[..., 0], robot),
-    )
-    perception = station.scenario.perception
-    return SceneCapture(
-        cloud=cloud,
-        camera=camera,
-        p_WTarget=np.asarray(task.target_position(station, context), dtype=np.float64),
-        X_WB=X_WB,
-        metadata={
-            "num_captures": int(perception.num_captures),
-            "stitch_voxel_m": perception.stitch_voxel_m,
-            "scene_offsets": station.scene_offsets,
-            "capture_poses_W": None if poses_W is None else np.asarray(poses_W).tolist(),
-        },
-    )
 
 
 @dataclass(frozen=True)
@@ -136,6 +82,8 @@ class CollectTrial:
     capture: str = "task_area"
     num_capture_poses: int = 3
     layout: str | None = None
+    scene: int | None = None
+    overrides: str | None = None
 
 
 def trial_layout(index: int, layouts: tuple[str, ...], num_modes: int) -> str | None:
@@ -162,6 +110,7 @@ def run_collect_trial(trial: CollectTrial) -> dict:
         collect_start(trial.index, trial.region, task.num_modes),
         trial.seed,
         layout=trial.layout,
+        overrides=trial.overrides,
         start_hook=lambda station, context: capture_scene(
             station,
             context,
@@ -194,6 +143,8 @@ def run_collect_trial(trial: CollectTrial) -> dict:
             "policy": trial.policy.label(),
             "region": trial.region,
             "layout": trial.layout or trial.task,
+            "scene": trial.scene,
+            "scene_overrides": trial.overrides,
             "reason": outcome.reason,
             "X_WB_reference": outcome.X_WB_reference,
             "sim_time_s": outcome.sim_time_s,
@@ -203,9 +154,10 @@ def run_collect_trial(trial: CollectTrial) -> dict:
     )
     name = rollout_filename(trial.index)
     save_rollout(Path(trial.output_dir) / name, record)
-    return manifest_entry(
-        record, name, {"wall_time_s": outcome.wall_time_s, "sim_time_s": outcome.sim_time_s}
-    )
+    info = {"wall_time_s": outcome.wall_time_s, "sim_time_s": outcome.sim_time_s}
+    if trial.scene is not None:
+        info["scene"] = trial.scene
+    return manifest_entry(record, name, info)
 
 
 def collect(
@@ -222,13 +174,15 @@ def collect(
     capture: str = "task_area",
     num_capture_poses: int = 3,
     layouts: tuple[str, ...] = (),
+    scenes: SceneGroup | None = None,
 ) -> dict:
     """Runs trials until the directory holds `successes` successful rollouts (or
     `max_attempts` trials in all); returns the manifest's stats. `capture`: where S is
     captured from — ``task_area`` (`num_capture_poses` seeded poses, `capture_poses`) or
     ``start`` (the start pose itself: leaks the label, kept for the leak measurement).
     `layouts`: scenarios whose scenes the trials take in turn (`trial_layout`; a task name is
-    its own scene) instead of the task's own alone."""
+    its own scene) instead of the task's own alone. `scenes`: a scene group (the module
+    docstring); with a scene count, `successes` are split evenly over the scenes."""
     if capture not in CAPTURE_MODES:
         raise UserError(f"capture must be one of {CAPTURE_MODES}, not {capture!r}")
     params = {"base_seed": base_seed, "region": region, "capture": capture}
@@ -239,6 +193,12 @@ def collect(
         for layout in layouts:  # a bad layout fails here, not in every worker
             make_task(task).scenario(0, layout=layout)
         params["layouts"] = list(layouts)
+    scenes = scenes or SceneGroup()
+    if scenes != SceneGroup():
+        if layouts:
+            raise UserError("--layouts and a scene group (--vary/--scenes) cannot be combined")
+        params["scenes"] = scenes.params()
+        make_task(task).scenario(0, scenes.overrides(0, 0))  # a bad group fails here
     num_modes = make_task(task).num_modes
     check_policy(policy)
     writer = RolloutWriter(output_dir, task, policy.label(), collect=params)
@@ -251,22 +211,37 @@ def collect(
     done = writer.done_indices
     todo = (i for i in itertools.count() if i not in done)
 
+    def successes_per_scene() -> dict[int, int]:
+        counts: dict[int, int] = {}
+        for e in writer.manifest["rollouts"]:
+            if e["success"] and e.get("scene") is not None:
+                counts[e["scene"]] = counts.get(e["scene"], 0) + 1
+        return counts
+
     def make(i: int) -> CollectTrial:
+        seed = base_seed * 1_000_000 + i
+        scene = scenes.scene_of(successes_per_scene())
         return CollectTrial(
             i,
             task,
-            base_seed * 1_000_000 + i,
+            seed,
             region,
             str(output_dir),
             policy,
             capture,
             num_capture_poses,
             trial_layout(i, layouts, num_modes),
+            scene,
+            scenes.overrides(scene, seed),
         )
 
     def need_more(in_flight: int) -> bool:
         attempts = len(writer.manifest["rollouts"]) + in_flight
-        return writer.num_successes < successes and attempts < max_attempts
+        if scenes.count is not None:
+            short = scenes.scene_of(successes_per_scene()) < scenes.count
+        else:
+            short = writer.num_successes < successes
+        return short and attempts < max_attempts
 
     t0 = time.perf_counter()
     bar = tqdm(
@@ -346,8 +321,27 @@ def main(argv=None) -> int:
         help="scenarios whose scenes the trials take in turn, e.g. 'drop pick_drop': the "
         "task's own and the full job's (default: the task's own only)",
     )  # fmt: skip
+    parser.add_argument(
+        "--vary", default="layout", choices=VARY,
+        help="what differs from scene to scene: the layout (default) or the furniture's "
+        "colours in the layout of --layout_seed",
+    )  # fmt: skip
+    parser.add_argument("--layout_seed", type=int, help="the fixed layout of --vary appearance")
+    parser.add_argument(
+        "--scenes", type=positive_int,
+        help="collect --successes / SCENES successes in each of SCENES scenes (default: "
+        "every trial its own scene)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.output_dir)
+    if args.scenes is not None and args.successes % args.scenes:
+        raise UserError(f"--successes {args.successes} is not a multiple of --scenes {args.scenes}")
+    scenes = SceneGroup(
+        args.vary,
+        args.layout_seed,
+        args.scenes,
+        None if args.scenes is None else args.successes // args.scenes,
+    )
     if args.policy == "expert":
         policy = PolicySpec("expert")
     else:
@@ -366,6 +360,7 @@ def main(argv=None) -> int:
         capture=args.capture,
         num_capture_poses=args.num_capture_poses,
         layouts=tuple(args.layouts),
+        scenes=scenes,
     )
     print(
         f"{args.task}/{policy.label()}: {stats['successes']} successes in {stats['attempts']} "

@@ -84,6 +84,25 @@ _VIEW_FIELDS = (
 _CACHE_VERSION = 1
 
 
+def first_scenes(entries: list[dict], manifest: dict, num_scenes: int, root) -> list[dict]:
+    """The entries (sorted by index) of scenes 0 … `num_scenes` − 1 of a scene-group
+    collection, each scene's first ``per_scene`` (a scene may hold a few more: trials that were
+    running when it got its share are kept by the collection)."""
+    group = manifest.get("collect", {}).get("scenes", {})
+    if "count" not in group:
+        raise ValueError(f"{root}: max_scenes needs a collection by scenes (collect --scenes)")
+    if num_scenes > group["count"]:
+        raise ValueError(f"{root}: max_scenes {num_scenes} > the {group['count']} scenes collected")
+    kept, per_scene = [], {}
+    for e in entries:
+        scene = e.get("scene")
+        if scene is None or scene >= num_scenes or per_scene.get(scene, 0) >= group["per_scene"]:
+            continue
+        per_scene[scene] = per_scene.get(scene, 0) + 1
+        kept.append(e)
+    return kept
+
+
 def split_rollouts(indices: list[int], val_fraction: float, seed: int) -> tuple[set, set]:
     """(train, val) sets of rollout indices: a seeded permutation, ceil(val_fraction · R)
     rollouts for validation (at least 1 when R >= 2 and val_fraction > 0)."""
@@ -108,6 +127,7 @@ class N2MDataset(Dataset):
         lenient: bool = False,
         cache_dir: str | os.PathLike | None = None,
         max_rollouts: int | None = None,
+        max_scenes: int | None = None,
         outcome: str = "success",
         capture_workers: int = 1,
     ) -> None:
@@ -126,6 +146,8 @@ class N2MDataset(Dataset):
             (e for e in manifest["rollouts"] if bool(e["success"]) in wanted and e.get("file")),
             key=lambda e: e["index"],
         )
+        if max_scenes is not None:
+            entries = first_scenes(entries, manifest, max_scenes, self.root)
         if max_rollouts is not None:
             entries = entries[:max_rollouts]
         train, val = split_rollouts([e["index"] for e in entries], val_fraction, split_seed)
@@ -163,6 +185,7 @@ class N2MDataset(Dataset):
                         views.poses_WB,
                         self.config.voxel_m,
                         rollout.metadata.get("layout"),
+                        rollout.metadata.get("scene_overrides"),
                     )
                     for rollout, views, path in zip(self.rollouts, self.views, files, strict=True)
                 ],

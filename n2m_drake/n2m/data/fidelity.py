@@ -37,7 +37,7 @@ from n2m_drake.n2m.data.augment import (
     sample_viewpoints,
     select_viewpoints,
 )
-from n2m_drake.n2m.data.collect import capture_scene
+from n2m_drake.n2m.data.capture import capture_scene
 from n2m_drake.n2m.data.render import (
     RenderParams,
     SceneRenderer,

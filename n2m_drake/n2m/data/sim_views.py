@@ -40,11 +40,14 @@ def capture_views(
     poses_WB: np.ndarray,
     voxel_m: float | None,
     layout: str | None = None,
+    overrides: str | None = None,
 ) -> list[PointCloudXYZRGB]:
     """The head camera's world-frame clouds at `poses_WB` (n, 3) in trial `seed`'s scene (of
-    `layout`, `Task.scenario`)."""
+    `layout`, with the scenario `overrides` of its scene group: `Task.scenario`)."""
     task = make_task(task_name)
-    station, _, diagram = build_rollout(task, task.make_expert(None), int(seed), layout=layout)
+    station, _, diagram = build_rollout(
+        task, task.make_expert(None), int(seed), layout=layout, overrides=overrides
+    )
     context = diagram.CreateDefaultContext()
     views = []
     for X_WB in np.asarray(poses_WB, dtype=np.float64):
@@ -87,7 +90,8 @@ class SimulatorViews:
 
 @dataclasses.dataclass(frozen=True)
 class ViewJob:
-    """One rollout's cache entry: where, which scene (task, seed, layout), which viewpoints."""
+    """One rollout's cache entry: where, which scene (task, seed, layout, scenario overrides),
+    which viewpoints."""
 
     cache_dir: Path
     rollout_file: Path
@@ -96,6 +100,7 @@ class ViewJob:
     poses_WB: np.ndarray
     voxel_m: float | None
     layout: str | None = None
+    overrides: str | None = None
 
     @functools.cached_property
     def paths(self) -> tuple[Path, Path]:
@@ -126,7 +131,9 @@ def _load_or_capture(job: ViewJob) -> SimulatorViews:
 
 
 def _capture(job: ViewJob) -> SimulatorViews:
-    views = capture_views(job.task_name, job.seed, job.poses_WB, job.voxel_m, job.layout)
+    views = capture_views(
+        job.task_name, job.seed, job.poses_WB, job.voxel_m, job.layout, job.overrides
+    )
     offsets = np.concatenate([[0], np.cumsum([len(v) for v in views])]).astype(np.int64)
     rows = [np.column_stack([v.xyz, v.rgb]).astype(np.float32) for v in views]
     points = np.concatenate(rows) if rows else np.zeros((0, 6), np.float32)  # none kept
