@@ -8,6 +8,7 @@ import pytest
 from n2m_drake.cli import UserError
 from n2m_drake.experiments import reposition
 from n2m_drake.scenario import ScenarioError
+from n2m_drake.scene import SceneGroup
 
 
 def test_oracle_pose_lets_the_expert_succeed(tmp_path):
@@ -83,6 +84,30 @@ def test_a_layout_reaches_every_trial_and_is_part_of_the_parameters(tmp_path, mo
         reposition.run("drop", ["oracle"], 2, 5, "expert", output=out)
     with pytest.raises(ScenarioError, match="not 'close_drawer'"):
         reposition.run("close_drawer", ["oracle"], 1, 5, "expert", layout="pick_drop")
+
+
+def test_an_appearance_group_keeps_the_layout_and_gives_each_trial_its_colours(
+    tmp_path, monkeypatch
+):
+    seen = []
+
+    def fake(trial):
+        seen.append(trial.overrides)
+        return _row(trial.index, oracle=(True, 0))
+
+    monkeypatch.setattr(reposition, "run_reposition_trial", fake)
+    out = tmp_path / "r.json"
+    group = SceneGroup("appearance", layout_seed=3)
+    result = reposition.run("pick", ["oracle"], 2, 5, "expert", output=out, scenes=group)
+    assert seen == [
+        "{layout_seed: 3, appearance_seed: 5000000}",
+        "{layout_seed: 3, appearance_seed: 5000001}",
+    ]
+    assert result["params"]["scenes"] == {"vary": "appearance", "layout_seed": 3}
+    with pytest.raises(UserError, match="same parameters"):  # the default group: other scenes
+        reposition.run("pick", ["oracle"], 2, 5, "expert", output=out)
+    with pytest.raises(UserError, match="no scene count"):
+        reposition.run("pick", ["oracle"], 1, 5, "expert", scenes=SceneGroup(count=2, per_scene=1))
 
 
 def test_a_retrained_policy_at_the_same_path_does_not_resume(tmp_path, monkeypatch):

@@ -31,6 +31,25 @@ def test_data_efficiency_trains_every_count_with_every_seed():
     assert pre[0].train_args[:2] == ("--pretrained", "enc.pt") and pre[1].train_args[0] == "--seed"
 
 
+def test_generalization_trains_on_the_first_scenes_and_tests_in_the_collections_group(tmp_path):
+    runs = study.variants("generalization", seeds=2, quick=False)
+    assert [v.value for v in runs[::2]] == ["1", "2", "3", "4", "5"]
+    assert runs[3].train_args == ("--max_scenes", "2", "--seed", "1")
+    manifest = {"collect": {"scenes": {"vary": "appearance", "layout_seed": 4, "count": 5,
+                                       "per_scene": 10}}}  # fmt: skip
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    group = study.evaluation_scenes("generalization", tmp_path, quick=False)
+    assert group.overrides(None, 77) == "{layout_seed: 4, appearance_seed: 77}"
+    assert study.evaluation_scenes("viewpoints", tmp_path, quick=False).params() == {
+        "vary": "layout"
+    }
+    manifest["collect"]["scenes"]["count"] = 3  # too few scenes for 1 … 5 (enough for --quick)
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    assert study.evaluation_scenes("generalization", tmp_path, quick=True).vary == "appearance"
+    with pytest.raises(UserError, match="--scenes 5"):
+        study.evaluation_scenes("generalization", tmp_path, quick=False)
+
+
 def _row(value, seed, rate, nll=-1.0):
     return {"variant": f"v{value}_{seed}", "value": value, "seed": seed, "success_rate": rate,
             "successes": int(rate * 10), "trials": 10, "epochs": 20, "train_minutes": 30.0,

@@ -31,6 +31,10 @@ the trial's scene against the first frames of ``--mobipi_demos`` (default
 intervals per predictor and, for several reference poses, which mode each predicted pose
 went to. ``--layout pick_drop`` runs the trials in the full job's scenes instead of the
 task's own (the scene of `Task.scenario`'s layout; e.g. drop with pick_drop's table in view).
+``--vary appearance --layout_seed L`` keeps every trial in the layout of seed L and gives each
+its own furniture colours (the trial's seed; `n2m_drake.scene`): the generalization study's
+unseen scenes of the appearance group (the default, ``--vary layout``, is the layout group's:
+every trial its own layout, the models' own colours).
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ from n2m_drake.policies.trials import (
     worker_init,
 )
 from n2m_drake.runs import write_json
+from n2m_drake.scene import VARY, SceneGroup
 from n2m_drake.tasks import make_task, task_names
 
 DEFAULT_SEED = 1000
@@ -115,14 +120,23 @@ def run(
     ray_address: str | None = None,
     mobipi_demos: str | None = None,
     layout: str | None = None,
+    scenes: SceneGroup | None = None,
 ) -> dict:
     """Runs (or resumes, from `output`) the trials; returns the result dict. `layout`: the
-    scenes of another scenario that runs the task (`Task.scenario`), e.g. ``pick_drop``."""
+    scenes of another scenario that runs the task (`Task.scenario`), e.g. ``pick_drop``.
+    `scenes`: what the trials' scenes vary in (a group without a scene count: every trial its
+    own scene; see the module docstring)."""
+    scenes = scenes or SceneGroup()
+    if scenes.count is not None:
+        raise UserError("reposition trials are each their own scene: no scene count")
     spec = PolicySpec() if policy == "expert" else PolicySpec("learned", str(repo_path(policy)))
     check_policy(spec)
     layout = None if layout == task_name else layout  # the task's own scenes
     if layout:
         make_task(task_name).scenario(0, layout=layout)  # a bad layout fails here, clearly
+        if scenes != SceneGroup():
+            raise UserError("--layout and --vary appearance cannot be combined")
+    make_task(task_name).scenario(0, scenes.overrides(None, 0))
     probe = RepositionTrial(0, task_name, 0, tuple(predictors), spec, checkpoint, mobipi_demos)
     if "n2m" in predictors:
         trial_predictor(probe, "n2m")  # a bad checkpoint fails here, not in a worker
@@ -147,6 +161,8 @@ def run(
     }
     if layout:
         params["layout"] = layout
+    if scenes != SceneGroup():
+        params["scenes"] = scenes.params()
     # The files' contents, not only their paths: a retrained checkpoint or policy at the same
     # path must not resume (and silently keep) trials of the old one.
     if "n2m" in predictors:
@@ -200,6 +216,7 @@ def run(
             checkpoint=checkpoint,
             mobipi_demos=mobipi_demos,
             layout=layout,
+            overrides=scenes.overrides(None, seed * 1_000_000 + i),
         )
         for i in range(trials)
         if (needed := missing_columns(rows.get(i), requested))
@@ -255,6 +272,12 @@ def main(argv=None) -> int:
         help="the scenes of another scenario that runs the task (e.g. pick_drop for pick, drop); "
         "Mobi-π's reference observations stay the demonstrations'",
     )
+    parser.add_argument(
+        "--vary", default="layout", choices=VARY,
+        help="what differs between the trials' scenes: the layout (default) or the furniture's "
+        "colours in the layout of --layout_seed",
+    )  # fmt: skip
+    parser.add_argument("--layout_seed", type=int, help="the fixed layout of --vary appearance")
     parser.add_argument("--workers", type=positive_int, default=2, help="processes / in flight")
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument("--ray_address", help="Ray cluster (default: start a local Ray)")
@@ -278,6 +301,7 @@ def main(argv=None) -> int:
         ray_address=args.ray_address,
         mobipi_demos=args.mobipi_demos,
         layout=args.layout,
+        scenes=SceneGroup(args.vary, args.layout_seed),
         command="python -m n2m_drake.experiments.reposition " + " ".join(map(str, given)),
     )
     write_json(args.output, result)

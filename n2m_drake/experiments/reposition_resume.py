@@ -2,9 +2,9 @@
 
 A run's results are a table: one row per trial (a seeded scene and navigation pose), one
 column per predictor (its pose and the policy's rollout from it). The scene parameters
-(`SCENE_KEYS`: task, policy, seed, layout, the navigation-pose rule) fix every row; each
-predictor's column further depends on its own parameters (`PREDICTOR_KEYS`: N2M's checkpoint
-and inference version, Mobi-π's demonstrations), and on nothing else. So a rerun
+(`SCENE_KEYS`: task, policy, seed, layout, scene group, the navigation-pose rule) fix every
+row; each predictor's column further depends on its own parameters (`PREDICTOR_KEYS`: N2M's
+checkpoint and inference version, Mobi-π's demonstrations), and on nothing else. So a rerun
 
 - with other scene parameters is refused (its rows would be other scenes);
 - with a predictor whose own parameters changed (a retrained checkpoint at the same path)
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from n2m_drake.cli import UserError
 
-SCENE_KEYS = ("task", "policy", "policy_sha256", "seed", "layout", "navigation")
+SCENE_KEYS = ("task", "policy", "policy_sha256", "seed", "layout", "scenes", "navigation")
 PREDICTOR_KEYS = {
     "n2m": ("checkpoint", "checkpoint_sha256", "n2m_inference"),
     "mobipi": ("mobipi_demos", "mobipi_demos_sha256"),

@@ -64,6 +64,7 @@ class RepositionTrial:
     checkpoint: str | None = None
     mobipi_demos: str | None = None
     layout: str | None = None
+    overrides: str | None = None  # scenario overrides of the trial's scene group
 
 
 _CACHE: dict = {}
@@ -102,7 +103,7 @@ def run_reposition_trial(trial: RepositionTrial) -> dict:
     task = make_task(trial.task)
     manipulation = make_policy(trial.policy, task)
     station, _, diagram = build_rollout(
-        task, task.make_expert(None), trial.seed, layout=trial.layout
+        task, task.make_expert(None), trial.seed, layout=trial.layout, overrides=trial.overrides
     )
     context = diagram.CreateDefaultContext()
     nav = navigation_pose(task, station, context, trial.seed, trial.index)
@@ -127,7 +128,12 @@ def run_reposition_trial(trial: RepositionTrial) -> dict:
             continue
         pose = np.asarray(prediction.X_WB, dtype=float)
         outcome = rollout(
-            task, manipulation, StartPose(world=tuple(pose)), trial.seed, layout=trial.layout
+            task,
+            manipulation,
+            StartPose(world=tuple(pose)),
+            trial.seed,
+            layout=trial.layout,
+            overrides=trial.overrides,
         )
         row[name] = {
             "success": bool(outcome.success),

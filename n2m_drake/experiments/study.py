@@ -16,7 +16,17 @@ A study is a list of variants of one N2M training run on the same rollouts (``--
 ``positional``       the random planar transform of each sample on / off
 ``encoder``          Point-BERT-style / PointNet / PointNet++ (SSG)
 ``pretrained``       the encoder from ``--pretrained`` vs random initialisation
+``generalization``   ``--max_scenes`` N ∈ 1 … 5 training scenes of a scene-group collection
+                     (``n2m.data.collect --scenes 5``), ``--seeds`` seeds each; judged in
+                     unseen scenes of the same group (the paper's Q3)
 =================  ==========================================================================
+
+The generalization study runs once per group, each on its own collection: ``--vary
+appearance --layout_seed L`` (the furniture's colours change, the layout stays; tested in
+layout L with colours no training scene had) or ``--vary layout`` (the layouts change, the
+colours stay; tested in unseen layouts). The test scenes follow from the collection's
+manifest. The paper's point at 0 scenes (no rollouts) has no N2M to judge: the Oracle and
+Reachability lines, and the shipped checkpoints' Heuristic and Stay columns, stand for it.
 
 Every variant is trained (``n2m.train``, one subprocess at a time, its log beside it; the flags
 of ``--train_args`` are shared by all, a variant's own flags come last) and then judged where it
@@ -55,6 +65,7 @@ from n2m_drake.n2m.train_config import budget_minutes
 from n2m_drake.n2m.train_config import parse_args as parse_train_args
 from n2m_drake.paths import shipped_policy
 from n2m_drake.runs import write_atomic, write_json
+from n2m_drake.scene import SceneGroup
 from n2m_drake.tasks import task_names
 
 QUICK_TRIALS = 1
@@ -89,6 +100,7 @@ def _studies(pretrained: str | None) -> dict[str, Study]:
     counts = ("5", "10", "20", "40", "70")
     views = ("0", "10", "30", "100", "300", "1000")
     encoders = ("point_bert", "pointnet", "pointnet2_ssg")
+    scenes = ("1", "2", "3", "4", "5")
     return {
         "data_efficiency": Study(
             "successful rollouts", counts, {n: ("--max_rollouts", n) for n in counts},
@@ -110,6 +122,10 @@ def _studies(pretrained: str | None) -> dict[str, Study]:
         "pretrained": Study(
             "encoder initialisation", ("pretrained", "random"),
             {"pretrained": ("--pretrained", pretrained or ""), "random": ()},
+        ),
+        "generalization": Study(
+            "training scenes", scenes, {n: ("--max_scenes", n) for n in scenes},
+            numeric=True, seeded=True,
         ),
     }  # fmt: skip
 
@@ -134,6 +150,22 @@ def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None)
         for value in values
         for k in seed_list
     ]
+
+
+def evaluation_scenes(study: str, data: Path, quick: bool) -> SceneGroup:
+    """The scene group of the study's test scenes: for ``generalization``, the collection's
+    own group (what it varies, its fixed layout), every trial its own scene; else the
+    default (every trial its own layout). Refuses a collection with too few scenes."""
+    if study != "generalization":
+        return SceneGroup()
+    group = (load_json(data / "manifest.json") or {}).get("collect", {}).get("scenes", {})
+    needed = int(_studies(None)[study].values[1 if quick else -1])
+    if group.get("count", 0) < needed:
+        raise UserError(
+            f"--data: {data} is not a collection of >= {needed} scenes (the generalization "
+            f"study needs n2m.data.collect --scenes {needed}); its scenes: {group or 'none'}"
+        )
+    return SceneGroup(group["vary"], group.get("layout_seed"))
 
 
 def shared_train_args(text: str, study: str) -> list[str]:
@@ -284,11 +316,13 @@ def run(args, command: str) -> dict:
     planned = variants(args.study, args.seeds, args.quick, args.pretrained)
     for variant in planned:  # every refusal (flags, a changed earlier run) before any work
         _timeout_s(train_argv(variant, args, out_dir / "train" / variant.name))
+    scenes = evaluation_scenes(args.study, args.data, args.quick)
     common = {
         "workers": args.workers,
         "command": command,
         "backend": args.backend,
         "ray_address": args.ray_address,
+        "scenes": scenes,
     }
     baselines = reposition.run(
         args.task, list(BASELINES), trials, reposition.DEFAULT_SEED, policy,
@@ -300,6 +334,7 @@ def run(args, command: str) -> dict:
         "task": args.task,
         "data": str(args.data),
         "factor": spec.factor,
+        "test_scenes": scenes.params(),
         "numeric": spec.numeric,
         "trials": trials,
         "seeds": 1 if args.quick or not spec.seeded else args.seeds,
