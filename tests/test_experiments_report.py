@@ -3,6 +3,7 @@
 import json
 
 from n2m_drake.experiments import report
+from n2m_drake.experiments.study_report import studies_table
 
 
 def _write(path, data):
@@ -239,3 +240,23 @@ def test_demo_seeds_table_gives_each_seeds_distance_to_the_reference_and_outcome
     assert rows[0] == "| 0 | 0.300 m, 3° | failed (grasp_missed) | — | not_reached | no |"
     assert rows[1] == "| 1 | 0.040 m, 3° | success | 0.050 m, 2° | success | yes |"
     assert "within 10 cm of its reference in 9/10 seeds; all stages succeeded in 9/10" in lines[-1]
+
+
+def test_studies_table_names_the_test_scenes_and_reads_the_aggregate(tmp_path):
+    value = {"success_mean": 0.6, "success_std": 0.1, "runs": 2, "train_errors": 0,
+             "eval_errors": 0, "trials": 100, "epochs_mean": 15, "train_minutes_mean": 20.0,
+             "best_val_nll_mean": -1.5}  # fmt: skip
+    result = {
+        "study": "generalization", "task": "pick", "trials": 50, "seeds": 2,
+        "factor": "training scenes", "command": "python -m n2m_drake.experiments.study ...",
+        "test_scenes": {"vary": "appearance", "layout_seed": 3},
+        "aggregate": {"values": {"1": value},
+                      "baselines": {"oracle": {"success_rate": 0.9, "trials": 50}}},
+    }  # fmt: skip
+    _write(tmp_path / "artifacts/studies/pick_gen/results.json", result)
+    _write(tmp_path / "artifacts/studies/unfinished/results.json", {"study": "viewpoints"})
+    lines = studies_table(tmp_path)
+    assert any("layout 3, unseen colours" in line and "2 seed(s)" in line for line in lines)
+    assert "| 1 | 2 | 0.60 ± 0.10 | 100 | 15 | 20.0 | -1.50 |" in lines
+    assert "| oracle (reference) | — | 0.90 | 50 | | | |" in lines
+    assert studies_table(tmp_path / "none") == ["_No studies run yet._"]

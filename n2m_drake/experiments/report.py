@@ -12,6 +12,7 @@
   encoders' ``artifacts/checkpoints/pretrained/<run>/metrics.json`` (``n2m.pretrain``),
 - ``artifacts/reposition/<task>.json`` (``experiments.reposition``),
 - ``artifacts/benchmark/<task>/results.json`` (``experiments.benchmark``),
+- ``artifacts/studies/<name>/results.json`` (``experiments.study``),
 - ``artifacts/sequence/<task>/<name>/`` (``run_sequence --copy_to``).
 
 Each table names the command that produced its numbers.
@@ -33,6 +34,7 @@ from n2m_drake.experiments.n2m_tables import (
     sequence_table,
     view_source_table,
 )
+from n2m_drake.experiments.study_report import studies_table
 from n2m_drake.paths import REPO_ROOT
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
@@ -178,6 +180,8 @@ def render(root: Path = REPO_ROOT) -> str:
     lines += ["", "### N2M: training views, re-rendered vs simulated", "", *view_source_table(root)]
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
     lines += ["", "### Benchmark: predictors × policies over seeds", "", *benchmark_table(root)]
+    lines += ["", "### Studies: data efficiency, generalization, ablations", ""]
+    lines += studies_table(root)
     lines += ["", "### The full job: navigate → reposition → manipulate", "", *sequence_table(root)]
     lines += ["", "### `make demo` over seeds 0–9", "", *demo_seeds_table(root)]
     return "\n".join(lines).rstrip() + "\n"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,33 @@ def table(result: dict) -> list[str]:
     for name, b in agg["baselines"].items():
         lines.append(f"| {name} (reference) | — | {b['success_rate']:.2f} | {b['trials']} | | | |")
     return lines
+
+
+def studies_table(root: Path) -> list[str]:
+    """Every finished study under ``artifacts/studies/`` (`experiments.study --output_dir`):
+    its table, trials × seeds, test scenes and command, and its plot."""
+    lines = []
+    for path in sorted((root / "artifacts" / "studies").glob("*/results.json")):
+        result = json.loads(path.read_text())
+        if "aggregate" not in result:
+            continue
+        group = result.get("test_scenes") or {}
+        scenes = ""
+        if group.get("vary") == "appearance":
+            scenes = f"; test scenes: layout {group['layout_seed']}, unseen colours"
+        elif result["study"] == "generalization":
+            scenes = "; test scenes: unseen layouts"
+        lines += [
+            f"**{result['task']}: {result['study']}** ({result['trials']} trials per run, "
+            f"{result['seeds']} seed(s) per value{scenes}) — `{result['command']}`",
+            "",
+            *table(result),
+            "",
+        ]
+        png = path.with_name("success.png")
+        if png.is_file():
+            lines += [f"![{result['task']} {result['study']}]({png.relative_to(root)})", ""]
+    return lines or ["_No studies run yet._"]
 
 
 def plot(result: dict, path: Path) -> None:
