@@ -21,9 +21,15 @@ def shipped_policy(task: str, name: str = "cnn") -> str:
     return f"artifacts/policies/{task}/{name}.pt"
 
 
-def shipped_n2m_checkpoint(task: str) -> str:
-    """The repo-relative N2M checkpoint shipped for task `task`."""
-    return f"artifacts/checkpoints/{task}.pt"
+def shipped_n2m_checkpoint(task: str, policy: str = "cnn") -> str:
+    """The repo-relative N2M checkpoint shipped for task `task`, trained on the rollouts of its
+    shipped policy `policy` (N2M learns one policy's preference): ``<task>.pt`` for the
+    default policy (the CNN), ``<task>_<policy>.pt`` for another."""
+    return (
+        f"artifacts/checkpoints/{task}.pt"
+        if policy == "cnn"
+        else (f"artifacts/checkpoints/{task}_{policy}.pt")
+    )
 
 
 def repo_path(path: str | os.PathLike) -> Path:

@@ -93,3 +93,16 @@ def test_two_policies_with_one_name_are_refused(tmp_path):
 def test_a_ray_address_without_the_ray_backend_is_refused(tmp_path):
     with pytest.raises(SystemExit):
         benchmark.main(["--task", "pick", "--ray_address", "auto", "--output_dir", str(tmp_path)])
+
+
+def test_each_policy_gets_the_n2m_checkpoint_trained_on_its_rollouts(tmp_path):
+    from n2m_drake.cli import UserError
+
+    assert benchmark.n2m_checkpoint("pick", "cnn") == "artifacts/checkpoints/pick.pt"
+    assert benchmark.n2m_checkpoint("pick", "transformer") == (
+        "artifacts/checkpoints/pick_transformer.pt"
+    )
+    assert benchmark.n2m_checkpoint("pick", "a/transformer.pt", "x.pt") == "x.pt"  # one for all
+    with pytest.raises(UserError, match="that policy's rollouts"):
+        benchmark.main(["--task", "pick", "--policies", "expert", "--predictors", "n2m",
+                        "--quick", "--output_dir", str(tmp_path)])  # fmt: skip

@@ -168,13 +168,21 @@ def test_benchmark_table_gives_mean_and_spread_per_policy(tmp_path):
         "task": "pick", "command": "python -m n2m_drake.experiments.benchmark --task pick",
         "policies": ["cnn"], "predictors": ["n2m"], "seeds": 6, "trials": 50,
         "aggregate": {"cnn": {"n2m": entry}},
-        "costs": {"n2m_collection_min": 14.0, "n2m_rollouts": 101, "n2m_training_min": 54.3,
-                  "policy_training_min": {"cnn": 31.0}},
+        "costs": {"policy_training_min": {"cnn": 31.0},
+                  "n2m": {"cnn": {"checkpoint": "artifacts/checkpoints/pick.pt",
+                                  "collection_min": 14.0, "rollouts": 101,
+                                  "rollout_policy": "cnn", "training_min": 54.3}}},
     }  # fmt: skip
     _write(tmp_path / "artifacts/benchmark/pick/results.json", result)
     lines = report.benchmark_table(tmp_path)
     assert "| n2m | 0.80 ± 0.10 | 0.036 ± 0.004 |" in lines
-    assert any("6 seeds × 50 trials" in line and "training 54 min" in line for line in lines)
+    assert any("6 seeds × 50 trials" in line for line in lines)
+    assert any(
+        line.startswith("- cnn: policy training 31 min")
+        and "rollouts of cnn" in line
+        and "training 54 min" in line
+        for line in lines
+    )
 
 
 def test_task_area_cell_counts_poses_the_expert_solves_and_the_policy_does_not():

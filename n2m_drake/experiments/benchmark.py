@@ -9,7 +9,11 @@ with base seed ``1000 + k``: its own scenes, none used in training (collections 
 below 1000). Run (policy, k) lands in ``<output_dir>/runs/<policy>_seed<k>.json`` and resumes
 trial by trial, so an interrupted benchmark reruns with the same command and redoes nothing
 finished. A policy is a name (``cnn`` → ``artifacts/policies/<task>/cnn.pt``) or a checkpoint
-path; ``--backend ray`` runs the trials on a Ray cluster (`n2m_drake.backends`).
+path; ``--backend ray`` runs the trials on a Ray cluster (`n2m_drake.backends`). N2M learns
+one policy's preference, so with each policy it predicts from the checkpoint trained on that
+policy's rollouts (`paths.shipped_n2m_checkpoint`: ``<task>.pt`` for the CNN,
+``<task>_<policy>.pt`` for another; a missing one is refused before any trial), unless
+``--checkpoint`` names one for all.
 
 The aggregation (`aggregate`), per policy and predictor: the success rate's mean ± sample
 standard deviation over the seeds, and the prediction time's mean ± standard deviation over
@@ -91,21 +95,37 @@ def aggregate(runs: dict[str, list[dict]], predictors) -> dict:
     return out
 
 
-def costs(task: str, policies: list[str], checkpoint: str | None) -> dict:
-    """Minutes each method cost to build, from the artifacts (None where not recorded)."""
-    ckpt = repo_path(checkpoint or shipped_n2m_checkpoint(task))
+def n2m_checkpoint(task: str, policy: str, override: str | None = None) -> str:
+    """The N2M checkpoint judged with `policy`: `override` (``--checkpoint``, for every policy)
+    or the one shipped for that policy (`shipped_n2m_checkpoint`: trained on its rollouts)."""
+    return override or shipped_n2m_checkpoint(task, policy_label(policy))
+
+
+def n2m_costs(checkpoint: str) -> dict:
+    """Minutes N2M's checkpoint cost to build: collecting its rollouts (the manifest of its
+    training data) and training; None where not recorded."""
+    ckpt = repo_path(checkpoint)
     metrics = load_json(ckpt.with_suffix(".metrics.json")) or {}
     config = load_json(ckpt.with_suffix(".config.json")) or {}
     data = config.get("data")
     manifest = load_json(repo_path(data) / "manifest.json") if data else None
     collect_s = (manifest or {}).get("stats", {}).get("wall_time_s")
-    out = {
-        "n2m_collection_min": None if collect_s is None else collect_s / 60,
-        "n2m_rollouts": (manifest or {}).get("stats", {}).get("successes"),
-        "n2m_training_min": (metrics["train_seconds"] / 60 if "train_seconds" in metrics else None),
-        "policy_training_min": {},
+    return {
+        "checkpoint": checkpoint,
+        "collection_min": None if collect_s is None else collect_s / 60,
+        "rollouts": (manifest or {}).get("stats", {}).get("successes"),
+        "rollout_policy": (manifest or {}).get("policy"),
+        "training_min": metrics["train_seconds"] / 60 if "train_seconds" in metrics else None,
     }
+
+
+def costs(task: str, policies: list[str], checkpoint: str | None, with_n2m: bool = True) -> dict:
+    """Minutes each method cost to build, from the artifacts (None where not recorded): per
+    policy, its training and its N2M checkpoint's collection and training."""
+    out: dict = {"policy_training_min": {}, "n2m": {}}
     for policy in policies:
+        if with_n2m:
+            out["n2m"][policy_label(policy)] = n2m_costs(n2m_checkpoint(task, policy, checkpoint))
         path = policy_path(task, policy)
         train = load_json(repo_path(path).with_name(f"{Path(path).stem}_train_metrics.json"))
         epochs = (train or {}).get("epochs") or []
@@ -152,6 +172,15 @@ def run(args, command: str) -> dict:
         path = policy_path(args.task, policy)
         if path != "expert" and not repo_path(path).is_file():
             raise UserError(f"--policies: no checkpoint {path} for policy {policy!r}")
+        n2m = n2m_checkpoint(args.task, policy, args.checkpoint)
+        if "n2m" in args.predictors and not repo_path(n2m).is_file():
+            raise UserError(
+                f"no N2M checkpoint {n2m} for policy {policy!r}: N2M learns a policy's "
+                "preference from that policy's rollouts (n2m.data.collect --policy, then "
+                "n2m.train --copy_to there), or pass --checkpoint for every policy"
+            )
+    for policy in args.policies:
+        path = policy_path(args.task, policy)
         runs[policy_label(policy)] = [
             reposition.run(
                 args.task,
@@ -159,7 +188,7 @@ def run(args, command: str) -> dict:
                 trials,
                 reposition.DEFAULT_SEED + k,
                 path,
-                checkpoint=args.checkpoint,
+                checkpoint=n2m_checkpoint(args.task, policy, args.checkpoint),
                 workers=args.workers,
                 output=out_dir / "runs" / f"{policy_label(policy)}_seed{k}.json",
                 command=command,
@@ -178,7 +207,7 @@ def run(args, command: str) -> dict:
         "trials": trials,
         "base_seeds": [reposition.DEFAULT_SEED + k for k in range(seeds)],
         "aggregate": aggregate(runs, args.predictors),
-        "costs": costs(args.task, args.policies, args.checkpoint),
+        "costs": costs(args.task, args.policies, args.checkpoint, "n2m" in args.predictors),
         "wall_time_s": sum(r["wall_time_s"] for rs in runs.values() for r in rs),
     }
     write_json(out_dir / "results.json", result)
@@ -202,7 +231,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=positive_int, default=6)
     parser.add_argument("--trials", type=positive_int, default=50, help="per seed")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_SEEDS} × {QUICK_TRIALS}")
-    parser.add_argument("--checkpoint", help="N2M checkpoint (default artifacts/checkpoints/)")
+    parser.add_argument(
+        "--checkpoint",
+        help="one N2M checkpoint for every policy (default: each policy's own, "
+        "artifacts/checkpoints/<task>.pt for cnn, <task>_<policy>.pt for another)",
+    )
     parser.add_argument("--mobipi_demos", help="default outputs/demos/<task>_wide")
     parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--backend", choices=BACKENDS, default="local")

@@ -377,15 +377,23 @@ def benchmark_result_table(result: dict) -> list[str]:
             + f" | {_pm(t['predict_s_mean'], t['predict_s_std'], digits=3)} |"
         )
     c = result["costs"]
-    rollouts = "—" if c["n2m_rollouts"] is None else c["n2m_rollouts"]
-    minutes = ", ".join(f"{p} {_fmt(v, 0, ' min')}" for p, v in c["policy_training_min"].items())
     lines += [
         "",
         f"{result['seeds']} seeds × {result['trials']} trials per policy and predictor "
-        f"(task {result['task']}). Build cost: N2M rollout collection "
-        f"{_fmt(c['n2m_collection_min'], 0, ' min')} ({rollouts} successes), "
-        f"N2M training {_fmt(c['n2m_training_min'], 0, ' min')}; policy training: {minutes}.",
+        f"(task {result['task']}). Build cost per policy:",
+        "",
     ]
+    for p, minutes in c["policy_training_min"].items():
+        cost = f"- {p}: policy training {_fmt(minutes, 0, ' min')}"
+        n2m = c.get("n2m", {}).get(p)
+        if n2m:
+            rollouts = "—" if n2m["rollouts"] is None else n2m["rollouts"]
+            cost += (
+                f"; N2M (`{n2m['checkpoint']}`, rollouts of {n2m['rollout_policy'] or '—'}): "
+                f"collection {_fmt(n2m['collection_min'], 0, ' min')} ({rollouts} successes), "
+                f"training {_fmt(n2m['training_min'], 0, ' min')}"
+            )
+        lines.append(cost)
     return lines
 
 
