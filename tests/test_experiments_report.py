@@ -2,6 +2,9 @@
 
 import json
 
+import pytest
+
+from n2m_drake.cli import UserError
 from n2m_drake.experiments import report
 from n2m_drake.experiments.study_report import studies_table
 
@@ -268,3 +271,28 @@ def test_studies_table_names_the_test_scenes_and_reads_the_aggregate(tmp_path):
     assert "| 1 | 2 | 0.60 ± 0.10 | 100 | 15 | 20.0 | -1.50 |" in lines
     assert "| oracle (reference) | — | 0.90 | 50 | | | |" in lines
     assert studies_table(tmp_path / "none") == ["_No studies run yet._"]
+
+
+def test_quick_runs_every_experiment_into_its_own_directory(tmp_path, monkeypatch):
+    calls = []
+
+    class Fake:
+        def __init__(self, module):
+            self.module = module
+
+        def main(self, argv):
+            calls.append((self.module, argv))
+            return 0
+
+    monkeypatch.setattr(report.importlib, "import_module", Fake)
+    path = report.run_quick(tmp_path / "q")
+    modules = [m for m, _ in calls]
+    assert modules[:2] == ["n2m_drake.n2m.data.collect", "n2m_drake.experiments.benchmark"]
+    studies = [argv[argv.index("--study") + 1] for m, argv in calls if m.endswith(".study")]
+    assert set(studies) == set(report.STUDY_NAMES) - {"pretrained"}  # no encoder given
+    assert all("--quick" in argv for m, argv in calls[1:])
+    assert all(str(tmp_path / "q") in " ".join(argv) for _, argv in calls)
+    assert "### Studies" in path.read_text()
+    monkeypatch.setattr(Fake, "main", lambda self, argv: 1)
+    with pytest.raises(UserError, match="exited 1"):
+        report.run_quick(tmp_path / "q2")

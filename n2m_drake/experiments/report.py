@@ -16,11 +16,19 @@
 - ``artifacts/sequence/<task>/<name>/`` (``run_sequence --copy_to``).
 
 Each table names the command that produced its numbers.
+
+``--quick --output_dir DIR`` is a smoke run of every experiment instead (for CI and for a
+new setup): it collects a few expert rollouts in two scenes, runs the benchmark and every
+study with ``--quick`` (seconds of training, a trial or two each) into ``DIR/artifacts/`` and
+renders the results block from there into ``DIR/results.md`` (the README is left alone).
+The numbers of a quick run mean nothing; that every command runs, end to end, does.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import shlex
 from pathlib import Path
 
 from n2m_drake.cli import UserError, run_main
@@ -34,6 +42,7 @@ from n2m_drake.experiments.n2m_tables import (
     sequence_table,
     view_source_table,
 )
+from n2m_drake.experiments.study import STUDY_NAMES
 from n2m_drake.experiments.study_report import studies_table
 from n2m_drake.paths import REPO_ROOT
 
@@ -187,6 +196,44 @@ def render(root: Path = REPO_ROOT) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+QUICK_TASK = "pick"
+
+
+def quick_steps(out: Path, pretrained: str | None) -> list[tuple[str, list[str]]]:
+    """The commands of a quick run into `out`, in order: (module, argv)."""
+    data = out / "rollouts"
+    steps = [
+        ("n2m_drake.n2m.data.collect", ["--task", QUICK_TASK, "--policy", "expert",
+         "--successes", "4", "--scenes", "2", "--output_dir", str(data)]),
+        ("n2m_drake.experiments.benchmark", ["--task", QUICK_TASK, "--policies", "expert",
+         "--predictors", "oracle", "heuristic", "stay", "--quick",
+         "--output_dir", str(out / "artifacts" / "benchmark" / QUICK_TASK)]),
+    ]  # fmt: skip
+    for name in STUDY_NAMES:
+        if name == "pretrained" and not pretrained:
+            continue
+        extra = ["--pretrained", pretrained] if name == "pretrained" else []
+        steps.append(("n2m_drake.experiments.study", [
+            "--study", name, "--task", QUICK_TASK, "--data", str(data), "--quick",
+            "--workers", "1", "--output_dir", str(out / "artifacts" / "studies" / name), *extra,
+        ]))  # fmt: skip
+    return steps
+
+
+def run_quick(out: Path, pretrained: str | None = None) -> Path:
+    """Runs `quick_steps` in this process (each its module's ``main``) and renders the
+    results block of `out`; returns the rendered file."""
+    for module, argv in quick_steps(out, pretrained):
+        print(f"[report --quick] python -m {module} {shlex.join(argv)}", flush=True)
+        code = importlib.import_module(module).main(argv)
+        if code:
+            raise UserError(f"python -m {module} {shlex.join(argv)} exited {code}")
+    path = out / "results.md"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(render(out))
+    return path
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m n2m_drake.experiments.report",
@@ -195,7 +242,15 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
     parser.add_argument("--check", action="store_true", help="fail if the README is out of date")
+    parser.add_argument("--quick", action="store_true", help="a smoke run of every experiment")
+    parser.add_argument("--output_dir", type=Path, help="where --quick writes")
+    parser.add_argument("--pretrained", help="--quick: an encoder.pt for the pretrained study")
     args = parser.parse_args(argv)
+    if args.quick:
+        if args.output_dir is None:
+            parser.error("--quick needs --output_dir")
+        print(f"quick results: {run_quick(args.output_dir, args.pretrained)}")
+        return 0
     text = args.readme.read_text()
     if BEGIN not in text or END not in text:
         raise UserError(f"{args.readme} has no {BEGIN} … {END} block")
