@@ -197,7 +197,13 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
         flush=True,
     )
     # One loader for the whole run: persistent workers, the epoch carried by the sampler.
-    sampler = EpochSampler(len(train_ds), items_per_epoch, seed=config.seed)
+    sampler = EpochSampler(
+        len(train_ds),
+        items_per_epoch,
+        seed=config.seed,
+        groups=train_ds.item_rollouts if config.views_per_rollout > 1 else None,
+        group_size=config.views_per_rollout,
+    )
     loader = make_dataloader(
         train_ds,
         batch_size=config.batch_size,

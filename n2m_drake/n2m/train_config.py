@@ -68,6 +68,8 @@ class RunConfig:
             epoch then trains on a fresh random subset.
         max_val_items: validate on a fixed, seeded subset of this many validation items
             (None: all); they are rendered once and kept in memory (~200 kB each).
+        views_per_rollout: training batches hold views of one rollout this many at a time
+            (`EpochSampler` groups; 1: a plain random draw).
         pretrained: encoder weights from `n2m_drake.n2m.pretrain` (None: random init).
         init_from_labels: start the head at k-means clusters of training labels.
     """
@@ -89,6 +91,7 @@ class RunConfig:
     max_scenes: int | None = None
     max_items_per_epoch: int | None = None
     max_val_items: int | None = 1024
+    views_per_rollout: int = 1
     pretrained: str | None = None
     init_from_labels: bool = True
 
@@ -194,6 +197,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--view_consistency", type=nonneg_float, default=0.0,
         help="α_view: penalty on the disagreement of two views of one rollout (losses)",
     )  # fmt: skip
+    parser.add_argument(
+        "--views_per_rollout", type=positive_int, default=1,
+        help="training batches hold views of one rollout this many at a time (2: every batch "
+        "gives the view-consistency term batch/2 pairs; the batch size must be a multiple)",
+    )  # fmt: skip
     parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--copy_to", type=Path, help="also copy the best checkpoint here")
@@ -203,6 +211,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.resume is None and (args.task is None or args.data is None):
         parser.error("--task and --data are required (unless --resume)")
+    if args.batch_size % args.views_per_rollout:
+        parser.error(
+            f"--batch_size {args.batch_size} is not a multiple of --views_per_rollout "
+            f"{args.views_per_rollout} (a rollout's views would be split across batches)"
+        )
     return args
 
 
@@ -242,5 +255,6 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         max_scenes=args.max_scenes,
         max_items_per_epoch=debug.get("max_items_per_epoch", args.items_per_epoch),
         max_val_items=args.max_val_items if args.max_val_items and args.max_val_items > 0 else None,
+        views_per_rollout=args.views_per_rollout,
         pretrained=args.pretrained,
     )

@@ -200,3 +200,26 @@ def test_copy_to_ships_the_checkpoint_with_its_split(tmp_path, rollout_factory):
     assert "n2m.train" in split["command"]
     config = json.loads(ship.with_suffix(".config.json").read_text())
     assert config["task"] == "pick" and "machine" in config
+
+
+def test_views_per_rollout_pairs_every_batch(tmp_path, rollout_factory, monkeypatch):
+    rollout_factory(tmp_path / "data", 5)
+    seen = []
+    original = train_module.to_batch
+
+    def recording(collated):
+        batch = original(collated)
+        seen.append(batch.rollouts.tolist())
+        return batch
+
+    monkeypatch.setattr(train_module, "to_batch", recording)
+    config = small_config(tmp_path / "data", epochs=1, views_per_rollout=2)
+    run = tmp_path / "o" / "d" / "r"
+    run.mkdir(parents=True)
+    train_module.train(config, run, progress=False)
+    assert seen and all(len(ids) == 4 for ids in seen)
+    assert all(ids[0] == ids[1] and ids[2] == ids[3] for ids in seen)
+    with pytest.raises(SystemExit):  # a pair would straddle two batches
+        train_module.parse_args(
+            ["--task", "pick", "--data", "d", "--batch_size", "5", "--views_per_rollout", "2"]
+        )

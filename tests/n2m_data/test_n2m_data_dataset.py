@@ -190,6 +190,26 @@ def test_epoch_sampler_carries_the_epoch_and_is_seeded():
     assert len(list(EpochSampler(10, None, seed=0))) == 10
 
 
+def test_grouped_sampler_yields_each_rollouts_views_in_pairs():
+    from n2m_drake.n2m.data.dataset import EpochSampler
+
+    groups = [0] * 5 + [1] * 4 + [2] * 7  # odd counts: one view of 0 and of 2 left out
+    sampler = EpochSampler(len(groups), None, seed=1, groups=groups, group_size=2)
+    assert len(sampler) == 4 + 4 + 6
+    sampler.set_epoch(0)
+    order = [i for _, i in sampler]
+    assert len(order) == len(set(order)) == len(sampler)
+    pairs = [order[j : j + 2] for j in range(0, len(order), 2)]
+    assert all(groups[a] == groups[b] for a, b in pairs)
+    assert [i for _, i in sampler] == order  # seeded
+    sampler.set_epoch(1)
+    assert [i for _, i in sampler] != order
+    capped = EpochSampler(len(groups), 7, seed=1, groups=groups, group_size=2)
+    assert len(capped) == 6 and len(list(capped)) == 6  # whole pairs only
+    with pytest.raises(ValueError, match="one group per item"):
+        EpochSampler(4, None, group_size=2)
+
+
 def test_no_viewpoint_augmentation_uses_the_capture_poses(tmp_path, rollout_factory):
     offsets = [[-0.4, 0.0, 0.0], [-0.3, 0.2, 0.1], [-0.3, -0.2, -0.1]]
     rollouts = rollout_factory(tmp_path / "a", 2, capture_offsets=offsets)

@@ -37,7 +37,7 @@ import io
 import json
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -193,6 +193,11 @@ class N2MDataset(Dataset):
             )
 
     @property
+    def item_rollouts(self) -> list[int]:
+        """Each item's rollout (its position in `rollouts`), for grouping items by scene."""
+        return [r for r, _ in self._items]
+
+    @property
     def rollout_indices(self) -> list[int]:
         """Manifest indices of the rollouts in this split."""
         return [r.index for r in self.rollouts]
@@ -311,15 +316,42 @@ class EpochSampler(Sampler):
     """Yields ``(epoch, item)`` pairs: each epoch a seeded random subset of `num_items` of the
     `size` items (all of them by default), in random order.
 
+    With `groups` (each item's group: its rollout) and `group_size` k > 1, the order is made
+    of runs of k items of one group (each group's items shuffled and cut into runs, a
+    remainder left out that epoch; the runs shuffled): with a batch size that is a multiple
+    of k, every batch holds views of one rollout k at a time, so the view-consistency term
+    sees batch / k pairs in every batch instead of the few a random draw happens to pair
+    (~6 in a batch of 32 from 80 rollouts).
+
     The epoch travels with every index, so one DataLoader with persistent workers serves the
     whole run: no worker restart (~0.6 s to the first batch) nor per-rollout renderer rebuild
     per epoch. Call `set_epoch` before iterating; the same (seed, epoch) gives the same order,
     so a resumed run draws what an uninterrupted one would.
     """
 
-    def __init__(self, size: int, num_items: int | None = None, seed: int = 0) -> None:
+    def __init__(
+        self,
+        size: int,
+        num_items: int | None = None,
+        seed: int = 0,
+        groups: Sequence[int] | None = None,
+        group_size: int = 1,
+    ) -> None:
         self.size = int(size)
-        self.num_items = self.size if num_items is None else min(int(num_items), self.size)
+        self.group_size = int(group_size)
+        if self.group_size < 1:
+            raise ValueError(f"group_size must be >= 1, got {group_size}")
+        self._members: list[np.ndarray] = []
+        available = self.size
+        if self.group_size > 1:
+            if groups is None or len(groups) != self.size:
+                raise ValueError("EpochSampler: group_size > 1 needs one group per item")
+            groups = np.asarray(groups)
+            self._members = [np.flatnonzero(groups == g) for g in np.unique(groups)]
+            available = sum(len(m) // self.group_size * self.group_size for m in self._members)
+        self.num_items = available if num_items is None else min(int(num_items), available)
+        if self.group_size > 1:
+            self.num_items -= self.num_items % self.group_size
         self.seed = int(seed)
         self.epoch = 0
 
@@ -331,7 +363,17 @@ class EpochSampler(Sampler):
 
     def __iter__(self) -> Iterator[tuple[int, int]]:
         rng = np.random.default_rng([self.seed, self.epoch, EPOCH_SAMPLER_STREAM])
-        for i in rng.permutation(self.size)[: self.num_items]:
+        if self.group_size == 1:
+            order = rng.permutation(self.size)[: self.num_items]
+        else:
+            k = self.group_size
+            runs = []
+            for members in self._members:
+                shuffled = rng.permutation(members)
+                runs += [shuffled[j : j + k] for j in range(0, len(shuffled) - k + 1, k)]
+            order = np.concatenate([runs[r] for r in rng.permutation(len(runs))])
+            order = order[: self.num_items]
+        for i in order:
             yield (self.epoch, int(i))
 
 
