@@ -511,23 +511,19 @@ def validate_scenario(scenario: Scenario) -> None:
         fail(name, problem)
 
     model_names = {d.add_model.name for d in scenario.directives if d.add_model}
-    for i, r in enumerate(scenario.randomization):
-        if r.model not in model_names:
-            fail(
-                f"randomization[{i}].model",
-                f"no scene model named {r.model!r} (scene models: {sorted(model_names)})",
-            )
-        for attr in ("x_m", "y_m", "yaw_deg"):
-            lo_hi = getattr(r, attr)
-            if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
-                fail(f"randomization[{i}].{attr}", f"expected [low, high], got {lo_hi}")
-    for i, a in enumerate(scenario.appearance):
-        if a.model not in model_names:
-            fail(
-                f"appearance[{i}].model",
-                f"no scene model named {a.model!r} (scene models: {sorted(model_names)})",
-            )
-        for attr in ("hue", "saturation", "value"):
-            lo_hi = getattr(a, attr)
-            if len(lo_hi) != 2 or not 0.0 <= lo_hi[0] <= lo_hi[1] <= 1.0:
-                fail(f"appearance[{i}].{attr}", f"expected [low, high] in [0, 1], got {lo_hi}")
+    for name, entries, attrs, bounds in (
+        ("randomization", scenario.randomization, ("x_m", "y_m", "yaw_deg"), None),
+        ("appearance", scenario.appearance, ("hue", "saturation", "value"), (0.0, 1.0)),
+    ):
+        for i, entry in enumerate(entries):
+            if entry.model not in model_names:
+                fail(
+                    f"{name}[{i}].model",
+                    f"no scene model named {entry.model!r} (scene models: {sorted(model_names)})",
+                )
+            lo, hi = bounds or (-math.inf, math.inf)
+            for attr in attrs:
+                lo_hi = getattr(entry, attr)
+                if len(lo_hi) != 2 or not lo <= lo_hi[0] <= lo_hi[1] <= hi:
+                    within = f" in [{lo:g}, {hi:g}]" if bounds else ""
+                    fail(f"{name}[{i}].{attr}", f"expected [low, high]{within}, got {lo_hi}")

@@ -144,6 +144,17 @@ def _hex(rgb) -> str:
     return "#" + "".join(f"{int(round(255 * c)):02x}" for c in rgb)
 
 
+def add_vary_arguments(parser, between: str) -> None:
+    """The ``--vary`` / ``--layout_seed`` flags of a CLI whose scenes form a `SceneGroup`
+    (`between`: what the scenes are, for the help text)."""
+    parser.add_argument(
+        "--vary", default="layout", choices=VARY,
+        help=f"what differs between {between}: the layout (default) or the furniture's "
+        "colours in the layout of --layout_seed",
+    )  # fmt: skip
+    parser.add_argument("--layout_seed", type=int, help="the fixed layout of --vary appearance")
+
+
 # What a scene group varies from scene to scene (the paper's Q3 groups): the layout (colours
 # fixed: the models' own) or the appearance (layout fixed at a given layout seed).
 VARY = ("layout", "appearance")

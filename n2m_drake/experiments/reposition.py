@@ -72,7 +72,7 @@ from n2m_drake.policies.trials import (
     worker_init,
 )
 from n2m_drake.runs import write_json
-from n2m_drake.scene import VARY, SceneGroup
+from n2m_drake.scene import SceneGroup, add_vary_arguments
 from n2m_drake.tasks import make_task, task_names
 
 DEFAULT_SEED = 1000
@@ -272,12 +272,7 @@ def main(argv=None) -> int:
         help="the scenes of another scenario that runs the task (e.g. pick_drop for pick, drop); "
         "Mobi-π's reference observations stay the demonstrations'",
     )
-    parser.add_argument(
-        "--vary", default="layout", choices=VARY,
-        help="what differs between the trials' scenes: the layout (default) or the furniture's "
-        "colours in the layout of --layout_seed",
-    )  # fmt: skip
-    parser.add_argument("--layout_seed", type=int, help="the fixed layout of --vary appearance")
+    add_vary_arguments(parser, "the trials' scenes")
     parser.add_argument("--workers", type=positive_int, default=2, help="processes / in flight")
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument("--ray_address", help="Ray cluster (default: start a local Ray)")

@@ -65,7 +65,7 @@ from n2m_drake.n2m.data.rollouts import (
 from n2m_drake.policies.rollout import StartPose, rollout
 from n2m_drake.policies.trials import PolicySpec, check_policy, make_policy, worker_init
 from n2m_drake.pool import run_pool
-from n2m_drake.scene import VARY, SceneGroup
+from n2m_drake.scene import SceneGroup, add_vary_arguments
 from n2m_drake.tasks import make_task, task_names
 
 CAPTURE_MODES = ("task_area", "start")
@@ -321,12 +321,7 @@ def main(argv=None) -> int:
         help="scenarios whose scenes the trials take in turn, e.g. 'drop pick_drop': the "
         "task's own and the full job's (default: the task's own only)",
     )  # fmt: skip
-    parser.add_argument(
-        "--vary", default="layout", choices=VARY,
-        help="what differs from scene to scene: the layout (default) or the furniture's "
-        "colours in the layout of --layout_seed",
-    )  # fmt: skip
-    parser.add_argument("--layout_seed", type=int, help="the fixed layout of --vary appearance")
+    add_vary_arguments(parser, "the scenes")
     parser.add_argument(
         "--scenes", type=positive_int,
         help="collect --successes / SCENES successes in each of SCENES scenes (default: "
