@@ -133,7 +133,7 @@ class AppearanceRandomization:
 
     Attributes:
         model: model instance name as used in the scene directives.
-        hue, saturation, value: [low, high] ranges, in [0, 1] (hue wraps).
+        hue, saturation, value: [low, high] ranges within [0, 1] (hue 0 and 1 are both red).
     """
 
     model: str = ""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import colorsys
 import copy
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,7 +109,6 @@ def apply_appearance(plant, scene_graph, scenario: Scenario) -> dict[str, dict]:
     other properties, the render label included, are kept)."""
     if scenario.appearance_seed is None or not scenario.appearance:
         return {}
-    rng = np.random.default_rng([scenario.appearance_seed, APPEARANCE_STREAM])
     inspector = scene_graph.model_inspector()
     source = plant.get_source_id()
     applied = {}
@@ -122,6 +122,11 @@ def apply_appearance(plant, scene_graph, scenario: Scenario) -> dict[str, dict]:
             for g in plant.GetVisualGeometriesForBody(plant.get_body(i))
         ]
         colours = [_diffuse(inspector.GetPerceptionProperties(g)) for g in geometries]
+        # Each model its own generator (keyed by its name): listing another model leaves the
+        # colours of the others unchanged.
+        rng = np.random.default_rng(
+            [scenario.appearance_seed, APPEARANCE_STREAM, zlib.crc32(spec.model.encode())]
+        )
         palette = draw_palette(spec, [c for c in colours if c is not None], rng)
         for g, old in zip(geometries, colours, strict=True):
             if old is None:
@@ -200,13 +205,23 @@ class SceneGroup:
         if (self.count is None) != (self.per_scene is None):
             raise UserError("a scene group needs both a scene count and successes per scene")
 
-    def scene_of(self, successes_per_scene: dict[int, int]) -> int | None:
-        """The scene the next trial is for: the first that still lacks successes (None
-        without scenes; `count` when every scene has its share)."""
+    def scene_of(
+        self,
+        successes_per_scene: dict[int, int],
+        attempts_per_scene: dict[int, int] | None = None,
+        max_attempts_per_scene: int | None = None,
+    ) -> int | None:
+        """The scene the next trial is for: the first that still lacks successes and has
+        attempts left (None without scenes; `count` when none is left: every scene has its
+        share or has spent its attempts, so one hard scene cannot starve the others)."""
         if self.count is None:
             return None
+        attempts = attempts_per_scene or {}
         for k in range(self.count):
-            if successes_per_scene.get(k, 0) < self.per_scene:
+            spent = max_attempts_per_scene is not None and (
+                attempts.get(k, 0) >= max_attempts_per_scene
+            )
+            if successes_per_scene.get(k, 0) < self.per_scene and not spent:
                 return k
         return self.count
 

@@ -152,6 +152,21 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
     items_per_epoch = len(train_ds)
     if config.max_items_per_epoch is not None:
         items_per_epoch = min(items_per_epoch, config.max_items_per_epoch)
+    # One sampler for the whole run (the epoch travels with its indices); with views in
+    # groups it may hold fewer items (each rollout's remainder is left out in turn).
+    sampler = EpochSampler(
+        len(train_ds),
+        items_per_epoch,
+        seed=config.seed,
+        groups=train_ds.item_rollouts if config.views_per_rollout > 1 else None,
+        group_size=config.views_per_rollout,
+    )
+    if len(sampler) == 0:
+        raise ValueError(
+            f"{config.data}: no rollout has {config.views_per_rollout} training views "
+            "(--views_per_rollout)"
+        )
+    items_per_epoch = len(sampler)
     steps_per_epoch = max(1, items_per_epoch // config.batch_size)
     planned_epochs = config.epochs
     history: list[dict[str, Any]] = []
@@ -197,13 +212,6 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
         flush=True,
     )
     # One loader for the whole run: persistent workers, the epoch carried by the sampler.
-    sampler = EpochSampler(
-        len(train_ds),
-        items_per_epoch,
-        seed=config.seed,
-        groups=train_ds.item_rollouts if config.views_per_rollout > 1 else None,
-        group_size=config.views_per_rollout,
-    )
     loader = make_dataloader(
         train_ds,
         batch_size=config.batch_size,
@@ -308,8 +316,10 @@ def main(argv: list[str] | None = None) -> Path:
         stored = json.loads((run_dir / CONFIG).read_text())
         stored.pop(MACHINE_KEY, None)
         config = RunConfig.from_dict(stored)
+        # Fields added since the run was stored take their defaults (what the run used).
         stored = flatten_dict(stored)
-        if stored != flatten_dict(json.loads(json.dumps(config.to_dict()))):
+        loaded = flatten_dict(json.loads(json.dumps(config.to_dict())))
+        if any(k not in loaded or loaded[k] != v for k, v in stored.items()):
             raise UserError(f"--resume: {run_dir / CONFIG} does not round-trip")
         if args.max_minutes is not None:  # a new total budget: a run its budget cut continues
             config = dataclasses.replace(config, max_minutes=budget_minutes(args.max_minutes))

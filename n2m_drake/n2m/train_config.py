@@ -211,9 +211,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.resume is None and (args.task is None or args.data is None):
         parser.error("--task and --data are required (unless --resume)")
-    if args.batch_size % args.views_per_rollout:
+    batch_size = DEBUG["batch_size"] if args.debug else args.batch_size
+    if batch_size % args.views_per_rollout:
         parser.error(
-            f"--batch_size {args.batch_size} is not a multiple of --views_per_rollout "
+            f"--batch_size {batch_size} is not a multiple of --views_per_rollout "
             f"{args.views_per_rollout} (a rollout's views would be split across batches)"
         )
     return args

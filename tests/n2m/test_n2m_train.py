@@ -223,3 +223,16 @@ def test_views_per_rollout_pairs_every_batch(tmp_path, rollout_factory, monkeypa
         train_module.parse_args(
             ["--task", "pick", "--data", "d", "--batch_size", "5", "--views_per_rollout", "2"]
         )
+
+
+def test_a_run_stored_before_new_fields_existed_resumes(tmp_path, rollout_factory):
+    rollout_factory(tmp_path / "data", 4, task="pick")
+    run_dir = train_module.main(
+        ["--task", "pick", "--data", str(tmp_path / "data"), "--num_components", "1",
+         "--output_dir", str(tmp_path / "runs"), "--debug", "--no_progress"]
+    )  # fmt: skip
+    config = json.loads((run_dir / "config.json").read_text())
+    for name in ("views_per_rollout", "max_scenes"):  # as a run stored by older code
+        del config[name]
+    (run_dir / "config.json").write_text(json.dumps(config))
+    assert train_module.main(["--resume", str(run_dir), "--no_progress"]) == run_dir

@@ -206,6 +206,31 @@ def test_scene_groups_fill_each_scene_in_turn_and_resume(tmp_path, fake_scene_tr
         collect_module.collect("pick", spec, tmp_path, 6, scenes=other, progress=False)
 
 
+def test_a_hopeless_scene_spends_only_its_share_of_the_attempts(
+    tmp_path, monkeypatch, scene_factory
+):
+    cloud, camera, target, label = scene_factory()
+
+    def fake(trial):  # scene 0 never succeeds
+        rollout = Rollout(
+            trial.index, trial.seed, label, trial.scene != 0,
+            cloud.select(np.arange(0, len(cloud), 50)), camera, target, {"reason": None},
+        )  # fmt: skip
+        save_rollout(f"{trial.output_dir}/{rollout_filename(trial.index)}", rollout)
+        return manifest_entry(rollout, rollout_filename(trial.index), {"scene": trial.scene})
+
+    monkeypatch.setattr(collect_module, "run_collect_trial", fake)
+    group = SceneGroup("layout", count=2, per_scene=2)
+    stats = collect_module.collect(
+        "pick", PolicySpec("expert"), tmp_path, 4, scenes=group, max_attempts=6, progress=False
+    )
+    scenes = [e["scene"] for e in read_manifest(tmp_path)["rollouts"]]
+    assert scenes == [0, 0, 0, 1, 1]  # scene 0 spent its 3 attempts; scene 1 still got its 2
+    assert stats["scenes_short"] == [0]
+    with pytest.raises(UserError, match="not 2 in each of 2 scenes"):
+        collect_module.collect("pick", PolicySpec("expert"), tmp_path / "x", 5, scenes=group)
+
+
 def test_scene_group_overrides_and_bad_groups():
     assert SceneGroup("layout", count=2, per_scene=5).overrides(1, 123) == "{layout_seed: 1}"
     assert SceneGroup().overrides(None, 123) is None  # every trial its own layout

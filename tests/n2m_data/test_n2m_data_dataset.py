@@ -241,3 +241,5 @@ def test_first_scenes_takes_each_scenes_share_in_index_order():
         first_scenes(entries, manifest, 4, "d")
     with pytest.raises(ValueError, match="collect --scenes"):
         first_scenes(entries, {"collect": {}}, 1, "d")
+    with pytest.raises(ValueError, match=r"scene\(s\) \[2\] hold fewer than 2"):
+        first_scenes(entries[:-1], manifest, 3, "d")

@@ -31,8 +31,12 @@ and one appearance (`n2m_drake.scene`), which ``--vary`` says how the scenes dif
 ``layout`` (scene k: the layout of seed k, the models' own colours) or ``appearance`` (every
 scene the layout of ``--layout_seed``, scene k the colours of seed k). Without ``--scenes``,
 ``--vary appearance`` gives every trial its own colours (seed: the trial's) in the layout of
-``--layout_seed``. Each rollout records its scene and its scenario overrides; evaluation
-rebuilds that scene, and `n2m.train --max_scenes N` trains on the first N scenes.
+``--layout_seed``. Scene k's seed is k whatever ``--seed`` is (the trials' own seeds, start
+poses and noise, follow ``--seed``; the test scenes of `experiments.reposition`, seeds ≥ 10⁹,
+never meet them); each scene gets its share of ``--max_attempts``, and those that spent it
+short of their successes are listed in the stats (``scenes_short``). Each rollout records its
+scene and its scenario overrides; evaluation rebuilds that scene, and `n2m.train
+--max_scenes N` trains on the first N scenes.
 """
 
 from __future__ import annotations
@@ -207,20 +211,30 @@ def collect(
             f"{output_dir} was collected with {writer.manifest['collect']}, not {params}; "
             "use the same parameters to resume, or another --output_dir"
         )
+    if scenes.count is not None and successes != scenes.count * scenes.per_scene:
+        raise UserError(
+            f"{successes} successes are not {scenes.per_scene} in each of {scenes.count} scenes"
+        )
     max_attempts = max_attempts if max_attempts is not None else 20 * successes
+    # A scene gets its share of the attempts: one where the policy rarely succeeds cannot
+    # use up the others'.
+    per_scene_attempts = None if scenes.count is None else -(-max_attempts // scenes.count)
     done = writer.done_indices
     todo = (i for i in itertools.count() if i not in done)
 
-    def successes_per_scene() -> dict[int, int]:
+    def per_scene(successes_only: bool) -> dict[int, int]:
         counts: dict[int, int] = {}
         for e in writer.manifest["rollouts"]:
-            if e["success"] and e.get("scene") is not None:
+            if (e["success"] or not successes_only) and e.get("scene") is not None:
                 counts[e["scene"]] = counts.get(e["scene"], 0) + 1
         return counts
 
+    def next_scene() -> int | None:
+        return scenes.scene_of(per_scene(True), per_scene(False), per_scene_attempts)
+
     def make(i: int) -> CollectTrial:
         seed = base_seed * 1_000_000 + i
-        scene = scenes.scene_of(successes_per_scene())
+        scene = next_scene()
         return CollectTrial(
             i,
             task,
@@ -238,7 +252,7 @@ def collect(
     def need_more(in_flight: int) -> bool:
         attempts = len(writer.manifest["rollouts"]) + in_flight
         if scenes.count is not None:
-            short = scenes.scene_of(successes_per_scene()) < scenes.count
+            short = next_scene() < scenes.count
         else:
             short = writer.num_successes < successes
         return short and attempts < max_attempts
@@ -284,6 +298,9 @@ def collect(
         if entries
         else 0.0,
     }
+    if scenes.count is not None:  # scenes that spent their attempts short of their share
+        got = per_scene(True)
+        stats["scenes_short"] = [k for k in range(scenes.count) if got.get(k, 0) < scenes.per_scene]
     writer.manifest["stats"] = stats
     writer.write()
     return stats

@@ -100,6 +100,12 @@ def first_scenes(entries: list[dict], manifest: dict, num_scenes: int, root) -> 
             continue
         per_scene[scene] = per_scene.get(scene, 0) + 1
         kept.append(e)
+    short = [k for k in range(num_scenes) if per_scene.get(k, 0) < group["per_scene"]]
+    if short:
+        raise ValueError(
+            f"{root}: scene(s) {short} hold fewer than {group['per_scene']} rollouts (the "
+            "collection spent their attempts short of their share); train on fewer scenes"
+        )
     return kept
 
 
@@ -194,7 +200,7 @@ class N2MDataset(Dataset):
 
     @property
     def item_rollouts(self) -> list[int]:
-        """Each item's rollout (its position in `rollouts`), for grouping items by scene."""
+        """Each item's rollout (its position in `rollouts`), for grouping a rollout's views."""
         return [r for r, _ in self._items]
 
     @property
@@ -371,8 +377,8 @@ class EpochSampler(Sampler):
             for members in self._members:
                 shuffled = rng.permutation(members)
                 runs += [shuffled[j : j + k] for j in range(0, len(shuffled) - k + 1, k)]
-            order = np.concatenate([runs[r] for r in rng.permutation(len(runs))])
-            order = order[: self.num_items]
+            order = [runs[r] for r in rng.permutation(len(runs))]
+            order = np.concatenate(order)[: self.num_items] if order else np.zeros(0, int)
         for i in order:
             yield (self.epoch, int(i))
 
