@@ -17,7 +17,7 @@ import zlib
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.geometry import PerceptionProperties, Rgba, Role, RoleAssign
+from pydrake.geometry import IllustrationProperties, PerceptionProperties, Rgba, Role
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from n2m_drake.cli import UserError
@@ -105,8 +105,8 @@ def apply_appearance(plant, scene_graph, scenario: Scenario) -> dict[str, dict]:
     Returns {model: {old colour: new colour}} as hex strings (recorded with the station).
 
     Drake cannot replace perception properties in place (`RoleAssign.kReplace` refuses
-    them), so the perception role is removed and assigned anew with the colour changed (its
-    other properties, the render label included, are kept)."""
+    them), so the perception and illustration roles are removed and assigned anew with the
+    colour changed (their other properties, the render label included, are kept)."""
     if scenario.appearance_seed is None or not scenario.appearance:
         return {}
     inspector = scene_graph.model_inspector()
@@ -137,10 +137,11 @@ def apply_appearance(plant, scene_graph, scenario: Scenario) -> dict[str, dict]:
             scene_graph.RemoveRole(source, g, Role.kPerception)
             scene_graph.AssignRole(source, g, perception)
             illustration = inspector.GetIllustrationProperties(g)
-            if illustration is not None:
-                illustration = type(illustration)(illustration)
+            if illustration is not None:  # the same way: a kReplace here warns, visualizer or not
+                illustration = IllustrationProperties(illustration)
                 illustration.UpdateProperty("phong", "diffuse", rgba)
-                scene_graph.AssignRole(source, g, illustration, RoleAssign.kReplace)
+                scene_graph.RemoveRole(source, g, Role.kIllustration)
+                scene_graph.AssignRole(source, g, illustration)
         applied[spec.model] = {_hex(old): _hex(new) for old, new in palette.items()}
     return applied
 
