@@ -145,6 +145,18 @@ def bench_n2m_forward(
 DEFAULT_CHECKPOINT = "artifacts/checkpoints/pick.pt"
 
 
+def _time_predictions(inference: N2MInference, observations: list, repeats: int):
+    """`repeats` predictions cycling through `observations` after one warm-up: the results
+    and each call's process CPU time (ms)."""
+    inference.predict(*observations[0])
+    results, cpu_ms = [], []
+    for i in range(repeats):
+        c0 = time.process_time()
+        results.append(inference.predict(*observations[i % len(observations)]))
+        cpu_ms.append((time.process_time() - c0) * 1e3)
+    return results, cpu_ms
+
+
 def bench_n2m_inference(
     checkpoint: str | None = DEFAULT_CHECKPOINT,
     repeats: int = 200,
@@ -159,7 +171,11 @@ def bench_n2m_inference(
     them. Keys: `inference_ms_median` / `_p90` (total, wall clock), `inference_cpu_ms_median`
     (process CPU time of the same calls, steadier on a shared machine), and
     `<stage>_ms_median` for the stages
-    filter, forward (grouping + network), sampling, footprint; `checkpoint` (None: an untrained
+    filter, forward (grouping + network), sampling, footprint, all at `num_threads` torch
+    threads (1: a parallel trial worker's setting); when the process's own thread count
+    differs (torch's default: one per core), `inference_default_threads_ms_median` and
+    `forward_default_threads_ms_median` time the same calls at that count (`default_threads`),
+    what the in-process CLI runs; `checkpoint` (None: an untrained
     default model, same cost), `collision_free_fraction`, `num_points_in_median`.
     """
     path = repo_path(checkpoint) if checkpoint else None
@@ -176,12 +192,7 @@ def bench_n2m_inference(
             for nav in task_area_poses(reference, p_target, seed, poses_per_scene):
                 station.set_base_pose(context, nav)
                 observations.append((station.capture_cloud(context), np.asarray(nav)))
-        inference.predict(*observations[0])  # warm-up
-        results, cpu_ms = [], []
-        for i in range(repeats):
-            c0 = time.process_time()
-            results.append(inference.predict(*observations[i % len(observations)]))
-            cpu_ms.append((time.process_time() - c0) * 1e3)
+        results, cpu_ms = _time_predictions(inference, observations, repeats)
         out = {
             "inference_ms_median": statistics.median(r.timing_ms["total"] for r in results),
             "inference_ms_p90": _p90([r.timing_ms["total"] for r in results]),
@@ -189,6 +200,18 @@ def bench_n2m_inference(
         }
         for stage in ("filter", "forward", "sampling", "footprint"):
             out[f"{stage}_ms_median"] = statistics.median(r.timing_ms[stage] for r in results)
+        if previous_threads != num_threads:
+            # The in-process CLI path (`run_sequence`, `make demo`: one process, torch's
+            # default thread count) runs the network on every core.
+            torch.set_num_threads(previous_threads)
+            default, _ = _time_predictions(inference, observations, repeats)
+            out["default_threads"] = previous_threads
+            out["inference_default_threads_ms_median"] = statistics.median(
+                r.timing_ms["total"] for r in default
+            )
+            out["forward_default_threads_ms_median"] = statistics.median(
+                r.timing_ms["forward"] for r in default
+            )
         out.update(
             precision="bf16" if inference.config.bf16 else "fp32",
             checkpoint=checkpoint,

@@ -84,6 +84,7 @@ class VoxelGrid:
         self.starts = np.flatnonzero(first)
         self.counts = np.diff(np.append(self.starts, len(keys)))
         self._first = first
+        self._every_mean: PointCloudXYZRGB | None = None
 
     @property
     def num_voxels(self) -> int:
@@ -97,6 +98,15 @@ class VoxelGrid:
         voxels = np.asarray(voxels, dtype=np.int64).reshape(-1)
         if len(voxels) == 0:
             return PointCloudXYZRGB.empty()
+        if len(self.order) <= 2 * len(voxels):
+            # Few points per asked voxel (a cropped head-camera view: 1-8k points, 8192 draws):
+            # every voxel's mean once, then a lookup, ~3x cheaper than gathering the asked
+            # voxels' runs. The same values: the float64 sums of a voxel's float32 coordinates
+            # (similar magnitudes, a few dozen points) are exact in any order, so both ways give
+            # bit-identical means (checked on the bench's views).
+            if self._every_mean is None:
+                self._every_mean = self._all_means()
+            return self._every_mean.select(voxels)
         # The sorted positions of the asked voxels' points, one run per voxel, concatenated.
         counts = self.counts[voxels]
         run_starts = np.cumsum(counts) - counts

@@ -70,6 +70,13 @@ def test_voxel_grid_means_of_a_subset_equal_the_full_downsample():
         subset = grid.means(some)  # with repeats, then without
         np.testing.assert_allclose(subset.xyz, full.xyz[some], atol=1e-7)
         np.testing.assert_array_equal(subset.rgb, full.rgb[some])
+    # As many draws as points or more: the every-voxel lookup, bit-identical to the runs.
+    many = rng.integers(0, grid.num_voxels, len(cloud))
+    looked_up = grid.means(many)
+    gathered = [VoxelGrid(cloud, 0.02).means(many[i : i + 50]) for i in range(0, 500, 50)]
+    np.testing.assert_array_equal(looked_up.xyz[:500], np.concatenate([g.xyz for g in gathered]))
+    np.testing.assert_array_equal(looked_up.rgb[:500], np.concatenate([g.rgb for g in gathered]))
+    np.testing.assert_allclose(looked_up.xyz, full.xyz[many], atol=1e-7)
     with pytest.raises(ValueError, match="empty"):
         VoxelGrid(PointCloudXYZRGB.empty(), 0.02)
 
