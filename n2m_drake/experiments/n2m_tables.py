@@ -34,9 +34,20 @@ def _real_row(e: dict, train: dict) -> str:
         f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
         f"{e['rendered_nll_mean']:.2f} | {e['rendered_n2m_dist_label_m_median']:.3f} m | "
         f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° | "
-        f"{_fmt(e.get('capture_shift_prediction_m_median'), 3, ' m')} | "
-        f"{e['collision_free_fraction']:.2f} |"
+        f"{_capture_cell(e)} | {e['collision_free_fraction']:.2f} |"
     )
+
+
+def _capture_cell(e: dict) -> str:
+    """The capture-shift median, with (where evaluated) its signed mean along the offset and
+    the median move in units of the prediction's own spread σ."""
+    cell = _fmt(e.get("capture_shift_prediction_m_median"), 3, " m")
+    if e.get("capture_shift_along_offset_m_mean") is not None:
+        cell += (
+            f" (along {e['capture_shift_along_offset_m_mean']:+.3f} m; "
+            f"{e['capture_shift_in_sigmas_median']:.2f} σ, σ {e['mode_sigma_m_median']:.3f} m)"
+        )
+    return cell
 
 
 def _rendered_row(e: dict, train: dict) -> str:
@@ -76,7 +87,10 @@ def n2m_table(root: Path) -> list[str]:
             "through the full inference pipeline (what runs in the sequence). Beside it, the same",
             "poses' views re-rendered from the stitched cloud (the training input), their",
             "prediction gap, and the capture-pose check (the same scene captured 0.3 m to either",
-            "side: how far the predicted pose moves). Distances are medians, in the task frame;",
+            "side: how far the predicted pose moves; in brackets, where evaluated, the signed",
+            "mean of that move along the capture offset, +0.3 m for a model that follows the",
+            "capture, and the median move in units of the prediction's own position spread σ).",
+            "Distances are medians, in the task frame;",
             "the own-label distance, next to the reference pose's, shows how precisely N2M places",
             "the base.",
             "",

@@ -25,6 +25,12 @@ Reported:
   scene is captured 0.3 m to either side of the first navigation pose (the capture-pose leak
   check: a model that reads where the cloud was taken from moves with it; sides the robot
   cannot stand at or does not see the target from are left out);
+  ``capture_shift_along_offset_m_mean``: the signed part of those moves along the capture
+  offset (a model that follows the capture gives up to +0.3 m, none ≈ 0), and
+  ``capture_shift_in_sigmas_median``: each move in units of the first prediction's position
+  spread (``mode_sigma_m``: the heaviest mode's √(tr Σ_xy / 2)); a broad preference (a policy
+  that succeeds over a wide region) leaves the mode loosely pinned, and its moves are then a
+  small fraction of σ;
 - ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight),
   the modes chosen (``chosen_mode_counts``, nearest reference) and, for K ≥ 2, the distance
   between the two heaviest modes.
@@ -106,6 +112,12 @@ def _pose_errors(rollout, chosen_W, all_success_T, reference_W) -> dict:
     return row
 
 
+def _position_sigma(result) -> float:
+    """The heaviest mode's position spread (m): √(tr Σ_xy / 2) of its covariance."""
+    covariance = np.asarray(result.covariances[0])
+    return float(np.sqrt(0.5 * (covariance[0, 0] + covariance[1, 1])))
+
+
 def _gap(a_W: np.ndarray, b_W: np.ndarray) -> tuple[float, float]:
     """Position (m) and yaw (deg) between two world poses."""
     return float(np.linalg.norm(a_W[:2] - b_W[:2])), float(
@@ -153,7 +165,7 @@ def evaluate(
             f"validation split: {sorted(held_out) or 'none'}){hint}"
         )
     task = make_task(manifest["task"])
-    rows, shifts = [], []
+    rows, shifts, follows, sigmas = [], [], [], []
     for rollout in loaded_successes:
         if rollout.index not in held_out:
             continue
@@ -204,6 +216,7 @@ def evaluate(
                 np.argmin(np.linalg.norm(reference_W[:, :2] - real.X_WB[:2], axis=1))
             )
             row["collision_free"] = bool(real.collision_free)
+            row["mode_sigma_m"] = _position_sigma(real)
             row["inference_ms"] = real.timing_ms["total"]
             rows.append(row)
         # The capture-pose check: the same scene captured 0.3 m to either side of the first
@@ -221,6 +234,10 @@ def evaluate(
                 continue
             shifted = inference.predict(station.capture_cloud(context), moved)
             shifts.append(_gap(shifted.X_WB, base.X_WB)[0])
+            # Signed: the part of the move along the capture offset (a leak follows it).
+            offset = (moved[:2] - nav[:2]) / SHIFT_M
+            follows.append(float(np.dot(shifted.X_WB[:2] - base.X_WB[:2], offset)))
+            sigmas.append(_position_sigma(base))
 
     def med(key):
         return float(statistics.median(row[key] for row in rows))
@@ -241,6 +258,11 @@ def evaluate(
         "capture_shift_m": SHIFT_M,
         "capture_shift_prediction_m_median": float(np.median(shifts)) if shifts else None,
         "capture_shift_pairs": len(shifts),
+        "capture_shift_along_offset_m_mean": float(np.mean(follows)) if follows else None,
+        "capture_shift_in_sigmas_median": (
+            float(np.median(np.divide(shifts, sigmas))) if shifts else None
+        ),
+        "mode_sigma_m_median": med("mode_sigma_m"),
         "num_draws": num_draws,
         "collision_free_fraction": float(np.mean([row["collision_free"] for row in rows])),
         "inference_ms_median": med("inference_ms"),

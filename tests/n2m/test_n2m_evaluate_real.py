@@ -86,6 +86,8 @@ def test_evaluation_feeds_the_real_capture_at_each_navigation_pose(
         assert np.isfinite(summary[key])
     assert summary["capture_shift_pairs"] >= 1
     assert summary["capture_shift_prediction_m_median"] >= 0.0
+    assert np.isfinite(summary["capture_shift_along_offset_m_mean"])
+    assert summary["mode_sigma_m_median"] > 0 and summary["capture_shift_in_sigmas_median"] >= 0
 
 
 def test_simulator_views_are_the_head_camera_at_the_kept_viewpoints(pick_rollouts, monkeypatch):
@@ -165,3 +167,8 @@ def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_ro
     summary = evaluate_module.evaluate(path, pick_rollouts, "all", views=1)["summary"]
     assert summary["capture_shift_pairs"] >= 1
     assert summary["capture_shift_prediction_m_median"] == pytest.approx(0.3, abs=0.02)
+    # It moves *with* the capture (the signed part along the offset is the whole move), and by
+    # 0.3 / 0.05 = 6 of its own σ (its mixture: σ 5 cm).
+    assert summary["capture_shift_along_offset_m_mean"] == pytest.approx(0.3, abs=0.02)
+    assert summary["mode_sigma_m_median"] == pytest.approx(0.05, rel=0.05)
+    assert summary["capture_shift_in_sigmas_median"] == pytest.approx(6.0, rel=0.1)
