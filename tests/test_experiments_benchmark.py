@@ -106,3 +106,37 @@ def test_each_policy_gets_the_n2m_checkpoint_trained_on_its_rollouts(tmp_path):
     with pytest.raises(UserError, match="that policy's rollouts"):
         benchmark.main(["--task", "pick", "--policies", "expert", "--predictors", "n2m",
                         "--quick", "--output_dir", str(tmp_path)])  # fmt: skip
+
+
+def test_seeds_run_in_turn_for_every_policy_and_partial_results_are_written(tmp_path, monkeypatch):
+    """Seed 0 of every policy before seed 1: an interrupted run stays balanced, and what is
+    done so far is in results.json / table.md (marked incomplete) after every run."""
+    calls, seen = [], []
+
+    def fake_run(task, predictors, trials, seed, policy, output, **kwargs):
+        calls.append((policy, seed))
+        if calls[1:]:  # the file written after the previous run
+            seen.append(json.loads((tmp_path / "results.json").read_text())["seeds_done"])
+        return _result([True, False], [0.1, 0.2])
+
+    monkeypatch.setattr(benchmark.reposition, "run", fake_run)
+    argv = ["--task", "pick", "--policies", "expert", "transformer", "--predictors", "n2m",
+            "--checkpoint", "artifacts/checkpoints/pick.pt", "--seeds", "2", "--trials", "2",
+            "--output_dir", str(tmp_path)]  # fmt: skip
+    monkeypatch.setattr(benchmark, "costs", lambda *a, **k: {"policy_training_min": {}})
+    assert benchmark.main(argv) == 0
+    tf = "artifacts/policies/pick/transformer.pt"
+    assert calls == [("expert", 1000), (tf, 1000), ("expert", 1001), (tf, 1001)]
+    assert seen == [
+        {"expert": 1, "transformer": 0},
+        {"expert": 1, "transformer": 1},
+        {"expert": 2, "transformer": 1},
+    ]
+    result = json.loads((tmp_path / "results.json").read_text())
+    assert result["complete"] and result["seeds_done"] == {"expert": 2, "transformer": 2}
+    partial = {**result, "complete": False, "seeds_done": {"expert": 2, "transformer": 1}}
+    from n2m_drake.experiments.n2m_tables import benchmark_result_table
+
+    assert "seeds done (a run under way): expert 2, transformer 1 of 2" in "\n".join(
+        benchmark_result_table(partial)
+    )

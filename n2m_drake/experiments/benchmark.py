@@ -8,12 +8,14 @@ Seed k (k = 0 … ``--seeds`` − 1) is one `experiments.reposition` run of ``--
 with base seed ``1000 + k``: its own scenes, none used in training (collections use base seeds
 below 1000). Run (policy, k) lands in ``<output_dir>/runs/<policy>_seed<k>.json`` and resumes
 trial by trial, so an interrupted benchmark reruns with the same command and redoes nothing
-finished. A policy is a name (``cnn`` → ``artifacts/policies/<task>/cnn.pt``) or a checkpoint
-path; ``--backend ray`` runs the trials on a Ray cluster (`n2m_drake.backends`). N2M learns
-one policy's preference, so with each policy it predicts from the checkpoint trained on that
-policy's rollouts (`paths.shipped_n2m_checkpoint`: ``<task>.pt`` for the CNN,
-``<task>_<policy>.pt`` for another; a missing one is refused before any trial), unless
-``--checkpoint`` names one for all.
+finished; seeds run in turn for every policy (seed 0 of each, then seed 1, …) and
+``results.json`` / ``table.md`` are rewritten after each run, with ``seeds_done`` per policy
+and ``complete`` false until all are in. A policy is a name (``cnn`` →
+``artifacts/policies/<task>/cnn.pt``) or a checkpoint path; ``--backend ray`` runs the trials
+on a Ray cluster (`n2m_drake.backends`). N2M learns one policy's preference, so with each
+policy it predicts from the checkpoint trained on that policy's rollouts
+(`paths.shipped_n2m_checkpoint`: ``<task>.pt`` for the CNN, ``<task>_<policy>.pt`` for
+another; a missing one is refused before any trial), unless ``--checkpoint`` names one for all.
 
 The aggregation (`aggregate`), per policy and predictor: the success rate's mean ± sample
 standard deviation over the seeds, and the prediction time's mean ± standard deviation over
@@ -153,7 +155,9 @@ def plot(result: dict, path: Path) -> None:
     ax.set_xticks(x, predictors)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success (mean ± std over seeds)")
-    ax.set_title(f"{result['task']}: {result['seeds']} seeds × {result['trials']} trials")
+    done = min(result.get("seeds_done", {}).values(), default=result["seeds"])
+    seeds = f"{done} of {result['seeds']}" if done < result["seeds"] else f"{result['seeds']}"
+    ax.set_title(f"{result['task']}: {seeds} seeds × {result['trials']} trials")
     ax.legend(fontsize=8)
     fig.tight_layout()
     write_png(path, fig)
@@ -167,7 +171,6 @@ def run(args, command: str) -> dict:
     labels = [policy_label(p) for p in args.policies]
     if len(set(labels)) != len(labels):
         raise UserError(f"--policies: two policies share a name ({labels}); their runs would mix")
-    runs: dict[str, list[dict]] = {}
     for policy in args.policies:
         path = policy_path(args.task, policy)
         if path != "expert" and not repo_path(path).is_file():
@@ -179,40 +182,46 @@ def run(args, command: str) -> dict:
                 "preference from that policy's rollouts (n2m.data.collect --policy, then "
                 "n2m.train --copy_to there), or pass --checkpoint for every policy"
             )
-    for policy in args.policies:
-        path = policy_path(args.task, policy)
-        runs[policy_label(policy)] = [
-            reposition.run(
-                args.task,
-                args.predictors,
-                trials,
-                reposition.DEFAULT_SEED + k,
-                path,
-                checkpoint=n2m_checkpoint(args.task, policy, args.checkpoint),
-                workers=args.workers,
-                output=out_dir / "runs" / f"{policy_label(policy)}_seed{k}.json",
-                command=command,
-                backend=args.backend,
-                ray_address=args.ray_address,
-                mobipi_demos=args.mobipi_demos,
+    # Seeds outer, policies inner: an interrupted run has every policy at about the same
+    # number of seeds, and the results so far are written after each run.
+    runs = {policy_label(policy): [] for policy in args.policies}
+    result: dict = {}
+    for k in range(seeds):
+        for policy in args.policies:
+            runs[policy_label(policy)].append(
+                reposition.run(
+                    args.task,
+                    args.predictors,
+                    trials,
+                    reposition.DEFAULT_SEED + k,
+                    policy_path(args.task, policy),
+                    checkpoint=n2m_checkpoint(args.task, policy, args.checkpoint),
+                    workers=args.workers,
+                    output=out_dir / "runs" / f"{policy_label(policy)}_seed{k}.json",
+                    command=command,
+                    backend=args.backend,
+                    ray_address=args.ray_address,
+                    mobipi_demos=args.mobipi_demos,
+                )
             )
-            for k in range(seeds)
-        ]
-    result = {
-        "command": command,
-        "task": args.task,
-        "policies": [policy_label(p) for p in args.policies],
-        "predictors": list(args.predictors),
-        "seeds": seeds,
-        "trials": trials,
-        "base_seeds": [reposition.DEFAULT_SEED + k for k in range(seeds)],
-        "aggregate": aggregate(runs, args.predictors),
-        "costs": costs(args.task, args.policies, args.checkpoint, "n2m" in args.predictors),
-        "wall_time_s": sum(r["wall_time_s"] for rs in runs.values() for r in rs),
-    }
-    write_json(out_dir / "results.json", result)
-    write_atomic(out_dir / "table.md", ("\n".join(benchmark_result_table(result)) + "\n").encode())
-    plot(result, out_dir / "success.png")
+            result = {
+                "command": command,
+                "task": args.task,
+                "policies": [policy_label(p) for p in args.policies],
+                "predictors": list(args.predictors),
+                "seeds": seeds,
+                "seeds_done": {label: len(rs) for label, rs in runs.items()},
+                "complete": all(len(rs) == seeds for rs in runs.values()),
+                "trials": trials,
+                "base_seeds": [reposition.DEFAULT_SEED + j for j in range(seeds)],
+                "aggregate": aggregate({p: rs for p, rs in runs.items() if rs}, args.predictors),
+                "costs": costs(args.task, args.policies, args.checkpoint, "n2m" in args.predictors),
+                "wall_time_s": sum(r["wall_time_s"] for rs in runs.values() for r in rs),
+            }
+            write_json(out_dir / "results.json", result)
+            table = "\n".join(benchmark_result_table(result)) + "\n"
+            write_atomic(out_dir / "table.md", table.encode())
+            plot(result, out_dir / "success.png")
     return result
 
 

@@ -369,6 +369,15 @@ def _pm(mean, std, scale: float = 1.0, digits: int = 2) -> str:
     return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
 
 
+def _seeds_done(result: dict) -> str:
+    """The seeds line: "6 seeds", or while a run is under way the seeds each policy has."""
+    done = result.get("seeds_done")
+    if done is None or result.get("complete", True):
+        return f"{result['seeds']} seeds"
+    counts = ", ".join(f"{p} {n}" for p, n in done.items())
+    return f"seeds done (a run under way): {counts} of {result['seeds']}"
+
+
 def benchmark_result_table(result: dict) -> list[str]:
     """The Markdown table: predictors as rows, each policy's success and the prediction time."""
     agg, policies = result["aggregate"], list(result["aggregate"])
@@ -393,7 +402,7 @@ def benchmark_result_table(result: dict) -> list[str]:
     c = result["costs"]
     lines += [
         "",
-        f"{result['seeds']} seeds × {result['trials']} trials per policy and predictor "
+        f"{_seeds_done(result)} × {result['trials']} trials per policy and predictor "
         f"(task {result['task']}). Build cost per policy:",
         "",
     ]
