@@ -10,9 +10,11 @@ flags as well. Every benchmark and training run records `cpu_info()` beside its 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import platform
+from collections.abc import Iterator
 
 import torch
 
@@ -61,3 +63,19 @@ def cpu_info() -> dict:
         "amx_tile": bool(cpu._is_amx_tile_supported()),
         "precision": precision(),
     }
+
+
+@contextlib.contextmanager
+def torch_threads(num_threads: int | None) -> Iterator[None]:
+    """Run the block with torch (and, once torch is loaded, OpenMP libraries that resolve to
+    its libgomp, such as pykdtree) on `num_threads` threads, restoring the count afterwards;
+    None leaves the process's setting."""
+    previous = torch.get_num_threads()
+    if num_threads is None or num_threads == previous:
+        yield
+        return
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)

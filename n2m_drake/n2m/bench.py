@@ -171,11 +171,9 @@ def bench_n2m_inference(
     them. Keys: `inference_ms_median` / `_p90` (total, wall clock), `inference_cpu_ms_median`
     (process CPU time of the same calls, steadier on a shared machine), and
     `<stage>_ms_median` for the stages
-    filter, forward (grouping + network), sampling, footprint, all at `num_threads` torch
-    threads (1: a parallel trial worker's setting); when the process's own thread count
-    differs (torch's default: one per core), `inference_default_threads_ms_median` and
-    `forward_default_threads_ms_median` time the same calls at that count (`default_threads`),
-    what the in-process CLI runs; `checkpoint` (None: an untrained
+    filter, forward (grouping + network), sampling, footprint (the network runs on
+    `InferenceConfig.num_threads` threads, one, whatever the process's setting; `num_threads`
+    sets the process's, which the numpy stages see); `checkpoint` (None: an untrained
     default model, same cost), `collision_free_fraction`, `num_points_in_median`.
     """
     path = repo_path(checkpoint) if checkpoint else None
@@ -200,18 +198,6 @@ def bench_n2m_inference(
         }
         for stage in ("filter", "forward", "sampling", "footprint"):
             out[f"{stage}_ms_median"] = statistics.median(r.timing_ms[stage] for r in results)
-        if previous_threads != num_threads:
-            # The in-process CLI path (`run_sequence`, `make demo`: one process, torch's
-            # default thread count) runs the network on every core.
-            torch.set_num_threads(previous_threads)
-            default, _ = _time_predictions(inference, observations, repeats)
-            out["default_threads"] = previous_threads
-            out["inference_default_threads_ms_median"] = statistics.median(
-                r.timing_ms["total"] for r in default
-            )
-            out["forward_default_threads_ms_median"] = statistics.median(
-                r.timing_ms["forward"] for r in default
-            )
         out.update(
             precision="bf16" if inference.config.bf16 else "fp32",
             checkpoint=checkpoint,

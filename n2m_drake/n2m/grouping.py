@@ -25,8 +25,7 @@ Both are exact FPS from their first centre.
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -34,6 +33,8 @@ import fpsample
 import numpy as np
 import torch
 from pykdtree.kdtree import KDTree
+
+from n2m_drake.cpu import torch_threads
 
 FpsMethod = Literal["bucket_kdline", "exact"]
 
@@ -182,8 +183,7 @@ def group_batch(
     return stack_groups([group_cloud(np.asarray(c)[:, :3], levels, fps) for c in clouds])
 
 
-@contextlib.contextmanager
-def single_threaded_kdtree() -> Iterator[None]:
+def single_threaded_kdtree():
     """Run pykdtree queries on one OpenMP thread, restoring the thread count afterwards.
 
     A query of ~64 centres gains nothing from threads, and on a shared or oversubscribed
@@ -192,15 +192,7 @@ def single_threaded_kdtree() -> Iterator[None]:
     imported, pykdtree's OpenMP calls resolve to torch's libgomp (loaded globally), so
     torch's thread setting is the one that governs them.
     """
-    previous = torch.get_num_threads()
-    if previous == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
+    return torch_threads(1)
 
 
 def _check_xyz(xyz: np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from n2m_drake.cpu import native_bf16
+from n2m_drake.cpu import native_bf16, torch_threads
 from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
@@ -80,6 +80,11 @@ class InferenceConfig:
             whatever `num_draws` is).
         crop_radius_m, crop_min_height_m: the workspace crop (`AugmentConfig`'s, which
             `for_checkpoint` copies): points farther from the base or lower are dropped first.
+        num_threads: torch threads for the grouping and the network during a prediction
+            (restored afterwards; None: the process's setting). One by default: on this
+            2-core kind of machine a second thread saved ≤ 1.5 ms of the batch-1 forward when
+            the host was idle and cost 8–10 ms when it was busy (the 2-thread team waits for
+            a descheduled thread), so the in-process CLI runs as a trial worker does.
     """
 
     voxel_m: float = 0.02
@@ -96,6 +101,13 @@ class InferenceConfig:
     num_draws: int = 1
     crop_radius_m: float | None = None
     crop_min_height_m: float | None = None
+    num_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ValueError(
+                f"InferenceConfig.num_threads must be >= 1 or None, got {self.num_threads}"
+            )
 
     @classmethod
     def for_checkpoint(cls, extra: dict, **overrides) -> InferenceConfig:
@@ -288,9 +300,12 @@ class N2MInference:
         t0 = time.perf_counter()
         points = self.draws(cloud_W, X_WB)
         t1 = time.perf_counter()
-        groups = self.model.group(list(points))
-        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=c.bf16):
-            params = self.model(torch.from_numpy(points), groups)
+        with (
+            torch_threads(c.num_threads),
+            torch.inference_mode(),
+            torch.autocast("cpu", torch.bfloat16, enabled=c.bf16),
+        ):
+            params = self.model(torch.from_numpy(points), self.model.group(list(points)))
         if len(points) > 1:
             params = params.average_over_batch()
         t2 = time.perf_counter()

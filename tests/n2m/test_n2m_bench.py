@@ -5,7 +5,7 @@ import torch
 from n2m_drake.n2m.bench import bench_n2m_inference
 
 
-def test_inference_bench_times_both_thread_counts_and_restores_the_setting():
+def test_inference_bench_reports_its_stages_and_restores_the_thread_setting():
     previous = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -13,9 +13,8 @@ def test_inference_bench_times_both_thread_counts_and_restores_the_setting():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(previous)
-    assert out["num_threads"] == 1 and out["default_threads"] == 2
+    assert out["num_threads"] == 1
     assert out["num_observations"] == 1 and out["num_points_in_median"] > 1000
     stages = sum(out[f"{s}_ms_median"] for s in ("filter", "forward", "sampling", "footprint"))
     assert 0 < stages <= 1.5 * out["inference_ms_median"]  # medians of parts
-    assert out["inference_default_threads_ms_median"] > out["forward_default_threads_ms_median"] > 0
     assert out["checkpoint"] is None and out["precision"] in ("bf16", "fp32")

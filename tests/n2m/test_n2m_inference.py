@@ -113,6 +113,30 @@ def test_same_input_same_pose_and_empty_cloud_error(scene):
         inference.predict(PointCloudXYZRGB.empty(), X_WB)
 
 
+def test_the_network_runs_on_the_configured_threads_and_the_setting_is_restored(scene):
+    import torch
+
+    cloud, *_ = scene
+    seen = []
+    inference = N2MInference(model_aiming_at([0.7, 0.0, 0.0]), InferenceConfig(num_points=2048))
+    forward = inference.model.forward
+    inference.model.forward = lambda *a, **k: (
+        seen.append(torch.get_num_threads()) or forward(*a, **k)
+    )
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        inference.predict(cloud, X_WB)
+        assert seen == [1] and torch.get_num_threads() == 2
+        inference.config = dataclasses.replace(inference.config, num_threads=None)
+        inference.predict(cloud, X_WB)
+        assert seen == [1, 2]
+    finally:
+        torch.set_num_threads(previous)
+    with pytest.raises(ValueError, match="num_threads"):
+        InferenceConfig(num_threads=0)
+
+
 def write_checkpoint(path, task="synthetic", model=None):
     model = model or model_aiming_at([0.7, 0.0, 0.0])
     augment = dataclasses.asdict(AugmentConfig(num_points=2048))
