@@ -296,3 +296,13 @@ def test_quick_runs_every_experiment_into_its_own_directory(tmp_path, monkeypatc
     monkeypatch.setattr(Fake, "main", lambda self, argv: 1)
     with pytest.raises(UserError, match="exited 1"):
         report.run_quick(tmp_path / "q2")
+
+
+def test_a_per_policy_checkpoint_is_labelled_with_its_policy():
+    from pathlib import Path
+
+    from n2m_drake.experiments.n2m_tables import _checkpoint_label
+
+    assert _checkpoint_label(Path("a/pick.pt"), "pick") == "pick"
+    assert _checkpoint_label(Path("a/pick_transformer.pt"), "pick") == "pick, transformer policy"
+    assert _checkpoint_label(Path("a/other.pt"), "pick") == "other"

@@ -17,17 +17,27 @@ def _fmt(value, digits: int, unit: str = "") -> str:
     return "—" if value is None else f"{value:.{digits}f}{unit}"
 
 
-def _training_cells(e: dict, train: dict) -> str:
+def _checkpoint_label(path: Path, task: str) -> str:
+    """``pick`` for ``pick.pt`` (the CNN's rollouts); ``pick, transformer policy`` for
+    ``pick_transformer.pt`` (`paths.shipped_n2m_checkpoint`); other names as they are."""
+    if path.stem == task:
+        return task
+    if path.stem.startswith(task + "_"):
+        return f"{task}, {path.stem[len(task) + 1 :]} policy"
+    return path.stem
+
+
+def _training_cells(e: dict, train: dict, label: str | None = None) -> str:
     """The task, its rollouts, the training time and the held-out NLL: the first columns."""
     return (
-        f"| {e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
+        f"| {label or e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
         f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
         f"{e['nll_mean']:.2f} | "
     )
 
 
-def _real_row(e: dict, train: dict) -> str:
-    return _training_cells(e, train) + (
+def _real_row(e: dict, train: dict, label: str) -> str:
+    return _training_cells(e, train, label) + (
         f"{e['n2m_dist_label_m_median']:.3f} m, {e['n2m_yaw_to_label_deg_median']:.1f}° "
         f"({e['reference_dist_label_m_median']:.3f} m) | "
         f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
@@ -50,8 +60,8 @@ def _capture_cell(e: dict) -> str:
     return cell
 
 
-def _rendered_row(e: dict, train: dict) -> str:
-    return _training_cells(e, train) + (
+def _rendered_row(e: dict, train: dict, label: str) -> str:
+    return _training_cells(e, train, label) + (
         f"{e['n2m_dist_nearest_success_m_median']:.3f} m, "
         f"{e['n2m_yaw_to_nearest_success_deg_median']:.1f}° | "
         f"{e['n2m_dist_label_m_median']:.3f} m ({e['reference_dist_label_m_median']:.3f} m) | "
@@ -72,11 +82,12 @@ def n2m_table(root: Path) -> list[str]:
         if not train or not ev:
             continue
         e = ev["summary"]
+        label = _checkpoint_label(path, e["task"])
         if str(e.get("input", "")).startswith("real"):
-            real.append(_real_row(e, train))
+            real.append(_real_row(e, train, label))
         else:
-            rendered.append(_rendered_row(e, train))
-        commands += [f"- {e['task']}: `{train.get('command', '')}`; `{e.get('command', '')}`"]
+            rendered.append(_rendered_row(e, train, label))
+        commands += [f"- {label}: `{train.get('command', '')}`; `{e.get('command', '')}`"]
     if not real and not rendered:
         return ["_No N2M checkpoints yet._"]
     lines = []
