@@ -80,6 +80,7 @@ from n2m_drake.runs import flatten_dict, make_run_dir, write_json
 
 CONFIG = "config.json"
 METRICS = "metrics.json"
+COMMANDS = "commands.json"  # the invocations that made and resumed the run, in order
 CHECKPOINT_LAST = "checkpoint_last.pt"
 CHECKPOINT_BEST = "checkpoint_best.pt"
 
@@ -336,16 +337,23 @@ def main(argv: list[str] | None = None) -> Path:
         run_dir = make_run_dir(args.output_dir, config.task, label, config.seed)
         write_json(run_dir / CONFIG, config.to_dict() | {MACHINE_KEY: cpu_info()})
         resume = False
+    # Every invocation that worked on the run, in order: the first made it, the others resumed
+    # it (what the copied checkpoint's metrics name as its command).
+    command = "python -m n2m_drake.n2m.train " + " ".join(sys.argv[1:] if argv is None else argv)
+    commands_file = run_dir / COMMANDS
+    commands = json.loads(commands_file.read_text()) if commands_file.is_file() else []
+    write_json(commands_file, [*commands, command])
     metrics = train(config, run_dir, progress=not args.no_progress, resume=resume)
     if args.copy_to is not None:
         args.copy_to.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.copy_to.with_name(f".{args.copy_to.name}.tmp")
         shutil.copyfile(run_dir / CHECKPOINT_BEST, tmp)
         tmp.replace(args.copy_to)
-        command = "python -m n2m_drake.n2m.train " + " ".join(
-            sys.argv[1:] if argv is None else argv
+        commands = json.loads(commands_file.read_text())
+        write_json(
+            args.copy_to.with_suffix(".metrics.json"),
+            metrics | {"command": commands[0], "commands": commands},
         )
-        write_json(args.copy_to.with_suffix(".metrics.json"), metrics | {"command": command})
         write_json(
             args.copy_to.with_suffix(".config.json"), config.to_dict() | {MACHINE_KEY: cpu_info()}
         )

@@ -60,8 +60,15 @@ def test_debug_cli_writes_a_complete_run_dir(tmp_path, rollout_factory):
     # A resume may give the run a new total budget (one its budget stopped continues).
     assert train_module.main(["--resume", str(run_dir), "--max_minutes", "40", "--no_progress"])
     assert json.loads((run_dir / "config.json").read_text())["max_minutes"] == 40.0
-    train_module.main(["--resume", str(run_dir), "--no_progress"])  # keeps the run's own
+    copy = tmp_path / "shipped" / "pick.pt"
+    # keeps the run's own budget
+    train_module.main(["--resume", str(run_dir), "--no_progress", "--copy_to", str(copy)])
     assert json.loads((run_dir / "config.json").read_text())["max_minutes"] == 40.0
+    # The copy names the command that made the run, and every one that resumed it.
+    shipped = json.loads(copy.with_suffix(".metrics.json").read_text())
+    assert shipped["command"].startswith("python -m n2m_drake.n2m.train --task pick --data")
+    assert len(shipped["commands"]) == 3 and "--copy_to" in shipped["commands"][2]
+    assert [c.split()[3] for c in shipped["commands"]] == ["--task", "--resume", "--resume"]
 
 
 def test_task_must_match_the_data(tmp_path, rollout_factory):
