@@ -137,6 +137,7 @@ def test_seeds_run_in_turn_for_every_policy_and_partial_results_are_written(tmp_
     partial = {**result, "complete": False, "seeds_done": {"expert": 2, "transformer": 1}}
     from n2m_drake.experiments.n2m_tables import benchmark_result_table
 
-    assert "seeds done (a run under way): expert 2, transformer 1 of 2" in "\n".join(
-        benchmark_result_table(partial)
+    assert (
+        "A run under way: seeds done expert 2, transformer 1 (of 2 seeds), × 2 trials"
+        in "\n".join(benchmark_result_table(partial))
     )

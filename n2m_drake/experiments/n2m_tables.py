@@ -386,7 +386,7 @@ def _seeds_done(result: dict) -> str:
     if done is None or result.get("complete", True):
         return f"{result['seeds']} seeds"
     counts = ", ".join(f"{p} {n}" for p, n in done.items())
-    return f"seeds done (a run under way): {counts} of {result['seeds']}"
+    return f"A run under way: seeds done {counts} (of {result['seeds']} seeds),"
 
 
 def benchmark_result_table(result: dict) -> list[str]:
