@@ -1,9 +1,14 @@
 """N2M studies in closed loop: data efficiency (the paper's Q2) and the ablations.
 
     python -m n2m_drake.experiments.study --study data_efficiency --task pick \\
-        --data outputs/n2m_rollouts/pick_v2 --seeds 3 --trials 50 \\
-        --train_args "--epochs 30 --crop_radius_m 3.5 --crop_min_height_m 0.03" \\
+        --data outputs/n2m_rollouts/pick_v3 --seeds 3 --trials 50 \\
+        --train_args "--steps 1200 --items_per_epoch 3200 --crop_radius_m 3.5 \\
+                      --crop_min_height_m 0.03" \\
         --output_dir artifacts/studies/pick_data_efficiency
+
+(``--steps``, not ``--epochs``, for data efficiency: an epoch is every kept view of the
+training rollouts once, so with fixed epochs a run on 5 rollouts would take 1/14 of the
+steps of one on 70.)
 
 A study is a list of variants of one N2M training run on the same rollouts (``--data``):
 

@@ -1,7 +1,8 @@
 """N2M training CLI: an N2MNet on the augmented samples of a rollout directory.
 
     python -m n2m_drake.n2m.train --task pick --data outputs/n2m_rollouts/pick \\
-        --output_dir outputs/n2m_train [--epochs N] [--max_minutes M] [--encoder point_bert] \\
+        --output_dir outputs/n2m_train [--epochs N | --steps S] [--max_minutes M] \\
+        [--encoder point_bert] \\
         [--pretrained outputs/n2m_pretrain/<run>/encoder.pt] \\
         [--copy_to artifacts/checkpoints/pick.pt]
     python -m n2m_drake.n2m.train --resume outputs/n2m_train/<date>/<time>_pick_point_bert_s0
@@ -170,6 +171,8 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
     items_per_epoch = len(sampler)
     steps_per_epoch = max(1, items_per_epoch // config.batch_size)
     planned_epochs = config.epochs
+    if config.steps is not None:
+        planned_epochs = -(-config.steps // steps_per_epoch)  # whole epochs reaching them
     history: list[dict[str, Any]] = []
     best_nll = math.inf
     step = 0

@@ -58,6 +58,9 @@ class RunConfig:
         model, loss, optim, augment: the N2MNet, loss coefficients, optimizer and
             augmentation configs (`optim.max_steps` is recomputed from the plan).
         epochs: planned epochs (may be shortened by the time budget).
+        steps: plan by optimizer steps instead (None: by `epochs`): as many whole epochs as
+            reach this many steps, whatever the data size, so runs on fewer rollouts (the
+            data-efficiency study's 5 … 70) get the same training budget, not fewer steps.
         batch_size, val_fraction, split_seed, seed: data and initialisation settings.
         max_minutes: time budget (None: unbounded).
         num_workers: DataLoader workers (0: load in the main process).
@@ -81,6 +84,7 @@ class RunConfig:
     optim: TrainConfig = TrainConfig()
     augment: AugmentConfig = AugmentConfig()
     epochs: int = DEFAULT_EPOCHS
+    steps: int | None = None
     batch_size: int = 32
     val_fraction: float = 0.2
     split_seed: int = 0
@@ -136,6 +140,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--encoder", default="point_bert", choices=sorted(ENCODER_REGISTRY))
     parser.add_argument("--num_components", type=positive_int, help="K (default: the task's modes)")
     parser.add_argument("--epochs", type=positive_int, default=DEFAULT_EPOCHS)
+    parser.add_argument(
+        "--steps", type=positive_int, default=None,
+        help="plan by optimizer steps (whole epochs that reach them) instead of --epochs",
+    )  # fmt: skip
     parser.add_argument(
         "--max_minutes", type=float, default=None,
         help="training time budget, <= 0: no limit (default 15; with --resume: the run's own, "
@@ -247,6 +255,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             seed=args.seed,
         ),
         epochs=debug.get("epochs", args.epochs),
+        steps=None if args.debug else args.steps,
         batch_size=debug.get("batch_size", args.batch_size),
         val_fraction=args.val_fraction,
         seed=args.seed,

@@ -243,3 +243,17 @@ def test_a_run_stored_before_new_fields_existed_resumes(tmp_path, rollout_factor
         del config[name]
     (run_dir / "config.json").write_text(json.dumps(config))
     assert train_module.main(["--resume", str(run_dir), "--no_progress"]) == run_dir
+
+
+def test_a_step_budget_plans_the_epochs_that_reach_it(tmp_path, rollout_factory):
+    """--steps: 16 items of batch 4 make 4 steps an epoch, so 9 steps plan 3 whole epochs
+    (and `epochs` is ignored); the run stops there."""
+    rollout_factory(tmp_path / "data", 4)
+    run = tmp_path / "o" / "d" / "steps"
+    run.mkdir(parents=True)
+    metrics = train_module.train(
+        small_config(tmp_path / "data", epochs=50, steps=9), run, progress=False
+    )
+    assert (metrics["planned_epochs"], metrics["epochs_done"]) == (3, 3)
+    args = train_module.parse_args(["--task", "pick", "--data", "d", "--steps", "700"])
+    assert train_module.config_from_args(args).steps == 700
