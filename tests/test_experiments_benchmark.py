@@ -138,6 +138,6 @@ def test_seeds_run_in_turn_for_every_policy_and_partial_results_are_written(tmp_
     from n2m_drake.experiments.n2m_tables import benchmark_result_table
 
     assert (
-        "A run under way: seeds done expert 2, transformer 1 (of 2 seeds), × 2 trials"
+        "Partial (rerun the command to continue): seeds done expert 2, transformer 1 (of 2), × 2"
         in "\n".join(benchmark_result_table(partial))
     )

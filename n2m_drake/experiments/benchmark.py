@@ -155,9 +155,12 @@ def plot(result: dict, path: Path) -> None:
     ax.set_xticks(x, predictors)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success (mean ± std over seeds)")
-    done = min(result.get("seeds_done", {}).values(), default=result["seeds"])
-    seeds = f"{done} of {result['seeds']}" if done < result["seeds"] else f"{result['seeds']}"
-    ax.set_title(f"{result['task']}: {seeds} seeds × {result['trials']} trials")
+    if result.get("complete", True):
+        title = f"{result['task']}: {result['seeds']} seeds × {result['trials']} trials"
+    else:
+        done = ", ".join(f"{p} {n}" for p, n in result["seeds_done"].items())
+        title = f"{result['task']}: partial, seeds {done} of {result['seeds']}"
+    ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
     write_png(path, fig)

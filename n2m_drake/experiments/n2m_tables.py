@@ -27,10 +27,11 @@ def _checkpoint_label(path: Path, task: str) -> str:
     return path.stem
 
 
-def _training_cells(e: dict, train: dict, label: str | None = None) -> str:
-    """The task, its rollouts, the training time and the held-out NLL: the first columns."""
+def _training_cells(e: dict, train: dict, label: str) -> str:
+    """The checkpoint's label, its rollouts, the training time and the held-out NLL: the first
+    columns."""
     return (
-        f"| {label or e['task']} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
+        f"| {label} | {len(train['train_rollouts'])} / {len(train['val_rollouts'])} | "
         f"{train['epochs_done']} ({train['train_seconds'] / 60:.1f} min) | "
         f"{e['nll_mean']:.2f} | "
     )
@@ -381,12 +382,13 @@ def _pm(mean, std, scale: float = 1.0, digits: int = 2) -> str:
 
 
 def _seeds_done(result: dict) -> str:
-    """The seeds line: "6 seeds", or while a run is under way the seeds each policy has."""
+    """The seeds line: "6 seeds", or for a partial run (under way or interrupted) the seeds
+    each policy has."""
     done = result.get("seeds_done")
     if done is None or result.get("complete", True):
         return f"{result['seeds']} seeds"
     counts = ", ".join(f"{p} {n}" for p, n in done.items())
-    return f"A run under way: seeds done {counts} (of {result['seeds']} seeds),"
+    return f"Partial (rerun the command to continue): seeds done {counts} (of {result['seeds']}),"
 
 
 def benchmark_result_table(result: dict) -> list[str]:

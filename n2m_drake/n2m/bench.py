@@ -173,7 +173,7 @@ def bench_n2m_inference(
     `<stage>_ms_median` for the stages
     filter, forward (grouping + network), sampling, footprint (the network runs on
     `InferenceConfig.num_threads` threads, one, whatever the process's setting; `num_threads`
-    sets the process's, which the numpy stages see); `checkpoint` (None: an untrained
+    sets the process's torch setting for the rest); `checkpoint` (None: an untrained
     default model, same cost), `collision_free_fraction`, `num_points_in_median`.
     """
     path = repo_path(checkpoint) if checkpoint else None

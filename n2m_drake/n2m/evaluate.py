@@ -28,9 +28,9 @@ Reported:
   ``capture_shift_along_offset_m_mean``: the signed part of those moves along the capture
   offset (a model that follows the capture gives up to +0.3 m, none ≈ 0), and
   ``capture_shift_in_sigmas_median``: each move in units of the first prediction's position
-  spread (``mode_sigma_m``: the heaviest mode's √(tr Σ_xy / 2)); a broad preference (a policy
-  that succeeds over a wide region) leaves the mode loosely pinned, and its moves are then a
-  small fraction of σ;
+  spread (``mode_sigma_m``: √(tr Σ_xy / 2) of the mode nearest the chosen pose); a broad
+  preference (a policy that succeeds over a wide region) leaves the mode loosely pinned, and
+  its moves are then a small fraction of σ;
 - ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight),
   the modes chosen (``chosen_mode_counts``, nearest reference) and, for K ≥ 2, the distance
   between the two heaviest modes.
@@ -113,8 +113,10 @@ def _pose_errors(rollout, chosen_W, all_success_T, reference_W) -> dict:
 
 
 def _position_sigma(result) -> float:
-    """The heaviest mode's position spread (m): √(tr Σ_xy / 2) of its covariance."""
-    covariance = np.asarray(result.covariances[0])
+    """The position spread (m), √(tr Σ_xy / 2), of the mode nearest the chosen pose (the
+    heaviest unless a lighter mode's footprint was the free one)."""
+    nearest = int(np.argmin(np.linalg.norm(result.means_W[:, :2] - result.X_WB[:2], axis=1)))
+    covariance = np.asarray(result.covariances[nearest])
     return float(np.sqrt(0.5 * (covariance[0, 0] + covariance[1, 1])))
 
 

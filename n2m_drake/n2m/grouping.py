@@ -25,6 +25,7 @@ Both are exact FPS from their first centre.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -183,7 +184,7 @@ def group_batch(
     return stack_groups([group_cloud(np.asarray(c)[:, :3], levels, fps) for c in clouds])
 
 
-def single_threaded_kdtree():
+def single_threaded_kdtree() -> contextlib.AbstractContextManager[None]:
     """Run pykdtree queries on one OpenMP thread, restoring the thread count afterwards.
 
     A query of ~64 centres gains nothing from threads, and on a shared or oversubscribed

@@ -183,7 +183,10 @@ def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, An
         loaded = load_checkpoint(run_dir / CHECKPOINT_LAST, expected_config=config.model)
         model.load_state_dict(loaded.model.state_dict())
         state = loaded.extra
+        fused = [group.get("fused") for group in optimizer.param_groups]
         optimizer.load_state_dict(state["optimizer"])
+        for group, value in zip(optimizer.param_groups, fused, strict=True):
+            group["fused"] = value  # a run stored with the per-tensor loop resumes fused
         step, start_epoch = int(state["step"]), int(state["epoch"]) + 1
         planned_epochs = int(state["planned_epochs"])
         history = list(json.loads((run_dir / METRICS).read_text())["history"])[:start_epoch]
@@ -344,7 +347,10 @@ def main(argv: list[str] | None = None) -> Path:
     # it (what the copied checkpoint's metrics name as its command).
     command = "python -m n2m_drake.n2m.train " + " ".join(sys.argv[1:] if argv is None else argv)
     commands_file = run_dir / COMMANDS
-    commands = json.loads(commands_file.read_text()) if commands_file.is_file() else []
+    if commands_file.is_file():
+        commands = json.loads(commands_file.read_text())
+    else:  # a run made before runs recorded their commands
+        commands = ["(the command that made this run was not recorded)"] if resume else []
     write_json(commands_file, [*commands, command])
     metrics = train(config, run_dir, progress=not args.no_progress, resume=resume)
     if args.copy_to is not None:

@@ -99,6 +99,10 @@ class RunConfig:
     pretrained: str | None = None
     init_from_labels: bool = True
 
+    def __post_init__(self) -> None:
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"RunConfig.steps must be >= 1 or None, got {self.steps}")
+
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         out["model"] = self.model.to_dict()
@@ -142,7 +146,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--epochs", type=positive_int, default=DEFAULT_EPOCHS)
     parser.add_argument(
         "--steps", type=positive_int, default=None,
-        help="plan by optimizer steps (whole epochs that reach them) instead of --epochs",
+        help="plan by optimizer steps (whole epochs that reach them); overrides --epochs",
     )  # fmt: skip
     parser.add_argument(
         "--max_minutes", type=float, default=None,

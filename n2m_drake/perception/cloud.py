@@ -104,13 +104,15 @@ class PointCloudXYZRGB:
 
     def select(self, index_or_mask: np.ndarray) -> PointCloudXYZRGB:
         """The points picked by an index array or a bool mask (a copy)."""
-        index = np.asarray(index_or_mask)
-        if index.dtype == bool:
+        index = np.asarray(index_or_mask) if not isinstance(index_or_mask, slice) else None
+        if index is not None and index.dtype == bool:
             if index.shape != (len(self),):
                 raise IndexError(f"a mask of {index.shape} for a cloud of {len(self)} points")
             # `take` on the mask's indices: the same points, ~10x cheaper than boolean
             # indexing of the (N, 3) arrays when few are kept (N2M's crop of a 50k-point view).
             index = np.flatnonzero(index)
+        if index is None or not np.issubdtype(index.dtype, np.integer):
+            return PointCloudXYZRGB(self.xyz[index_or_mask], self.rgb[index_or_mask])
         return PointCloudXYZRGB(self.xyz.take(index, axis=0), self.rgb.take(index, axis=0))
 
     def to_npz(self, path: str | os.PathLike) -> None:

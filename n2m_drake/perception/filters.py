@@ -66,8 +66,9 @@ class VoxelGrid:
 
     The points are sorted by voxel key once (`order`; voxel v holds the points
     ``order[starts[v]:starts[v] + counts[v]]``). `means(voxels)` averages only the voxels asked
-    for: N2M inference draws 8192 of the ~40k voxels of a head-camera view and needs no
-    others (its 15 ms budget).
+    for when they are few against the points (N2M inference draws 8192 of the ~40k voxels of
+    an uncropped head-camera view: its 15 ms budget), and otherwise every voxel once, then
+    looks the asked ones up (a cropped view of 1–8k points).
     """
 
     def __init__(self, cloud: PointCloudXYZRGB, voxel_size_m: float) -> None:
@@ -101,9 +102,11 @@ class VoxelGrid:
         if len(self.order) <= 2 * len(voxels):
             # Few points per asked voxel (a cropped head-camera view: 1-8k points, 8192 draws):
             # every voxel's mean once, then a lookup, ~3x cheaper than gathering the asked
-            # voxels' runs. The same values: the float64 sums of a voxel's float32 coordinates
-            # (similar magnitudes, a few dozen points) are exact in any order, so both ways give
-            # bit-identical means (checked on the bench's views).
+            # voxels' runs. The same values in practice: the float64 sums of a voxel's float32
+            # coordinates (similar magnitudes, a few dozen points) are exact in any order (not
+            # guaranteed when a voxel mixes ~1e-12 with ~1e-2 values), so both ways give
+            # bit-identical means (checked on the bench's views and every shipped checkpoint's
+            # poses).
             if self._every_mean is None:
                 self._every_mean = self._all_means()
             return self._every_mean.select(voxels)

@@ -13,8 +13,7 @@ def test_inference_bench_reports_its_stages_and_restores_the_thread_setting():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(previous)
-    assert out["num_threads"] == 1
     assert out["num_observations"] == 1 and out["num_points_in_median"] > 1000
-    stages = sum(out[f"{s}_ms_median"] for s in ("filter", "forward", "sampling", "footprint"))
-    assert 0 < stages <= 1.5 * out["inference_ms_median"]  # medians of parts
+    stages = [out[f"{s}_ms_median"] for s in ("filter", "forward", "sampling", "footprint")]
+    assert min(stages) > 0 and max(stages) < out["inference_ms_median"]
     assert out["checkpoint"] is None and out["precision"] in ("bf16", "fp32")

@@ -239,10 +239,16 @@ def test_a_run_stored_before_new_fields_existed_resumes(tmp_path, rollout_factor
          "--output_dir", str(tmp_path / "runs"), "--debug", "--no_progress"]
     )  # fmt: skip
     config = json.loads((run_dir / "config.json").read_text())
-    for name in ("views_per_rollout", "max_scenes"):  # as a run stored by older code
+    for name in ("views_per_rollout", "max_scenes", "steps"):  # as a run stored by older code
         del config[name]
     (run_dir / "config.json").write_text(json.dumps(config))
-    assert train_module.main(["--resume", str(run_dir), "--no_progress"]) == run_dir
+    (run_dir / "commands.json").unlink()  # older runs did not record their commands
+    copy = tmp_path / "copy.pt"
+    resume = ["--resume", str(run_dir), "--no_progress", "--copy_to", str(copy)]
+    assert train_module.main(resume) == run_dir
+    commands = json.loads(copy.with_suffix(".metrics.json").read_text())["commands"]
+    assert commands[0].startswith("(the command that made this run was not recorded)")
+    assert commands[1].startswith("python -m n2m_drake.n2m.train --resume")
 
 
 def test_a_step_budget_plans_the_epochs_that_reach_it(tmp_path, rollout_factory):

@@ -231,3 +231,20 @@ def test_drake_images_and_point_cloud_system():
     out = PointCloudXYZRGB.from_drake(system.GetOutputPort("point_cloud").Eval(context))
     np.testing.assert_array_equal(out.xyz, cloud.xyz)
     np.testing.assert_array_equal(out.rgb, cloud.rgb)
+
+
+def test_select_takes_masks_index_arrays_lists_and_slices_alike():
+    rng = np.random.default_rng(0)
+    cloud = PointCloudXYZRGB(rng.random((50, 3)), rng.integers(0, 256, (50, 3), dtype=np.uint8))
+    mask = cloud.xyz[:, 0] > 0.5
+    index = np.flatnonzero(mask)
+    for picked in (cloud.select(mask), cloud.select(index), cloud.select(list(index))):
+        np.testing.assert_array_equal(picked.xyz, cloud.xyz[index])
+        np.testing.assert_array_equal(picked.rgb, cloud.rgb[index])
+    np.testing.assert_array_equal(cloud.select(slice(10, 20)).xyz, cloud.xyz[10:20])
+    np.testing.assert_array_equal(cloud.select(np.array([-1])).xyz, cloud.xyz[-1:])
+    assert len(cloud.select([])) == 0 and len(cloud.select(np.zeros(50, bool))) == 0
+    with pytest.raises(IndexError):
+        cloud.select(np.ones(49, bool))
+    with pytest.raises(IndexError):
+        cloud.select(np.array([50]))
