@@ -271,6 +271,11 @@ def test_studies_table_names_the_test_scenes_and_reads_the_aggregate(tmp_path):
     assert "| 1 | 2 | 0.60 ± 0.10 | 100 | 15 | 20.0 | -1.50 |" in lines
     assert "| oracle (reference) | — | 0.90 | 50 | | | |" in lines
     assert studies_table(tmp_path / "none") == ["_No studies run yet._"]
+    assert not any("partial" in line for line in lines)  # no plan recorded: nothing to judge
+    # A study with runs left to do says how far it got.
+    result |= {"planned": ["gen_1_s0", "gen_2_s0", "gen_3_s0"], "runs": [{"variant": "gen_1_s0"}]}
+    _write(tmp_path / "artifacts/studies/pick_gen/results.json", result)
+    assert any("partial: 1 of 3 runs" in line for line in studies_table(tmp_path))
 
 
 def test_quick_runs_every_experiment_into_its_own_directory(tmp_path, monkeypatch):

@@ -50,9 +50,15 @@ def studies_table(root: Path) -> list[str]:
             scenes = f"; test scenes: layout {group['layout_seed']}, unseen colours"
         elif result["study"] == "generalization":
             scenes = "; test scenes: unseen layouts"
+        done = {run.get("variant") for run in result.get("runs", [])}
+        planned = result.get("planned") or []
+        partial = ""
+        if planned and not set(planned) <= done:
+            finished = sum(name in done for name in planned)
+            partial = f"; partial: {finished} of {len(planned)} runs, rerun the command to go on"
         lines += [
             f"**{result['task']}: {result['study']}** ({result['trials']} trials per run, "
-            f"{result['seeds']} seed(s) per value{scenes}) — `{result['command']}`",
+            f"{result['seeds']} seed(s) per value{scenes}{partial}) — `{result['command']}`",
             "",
             *table(result),
             "",
