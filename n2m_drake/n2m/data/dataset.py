@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from n2m_drake.cpu import torch_threads
 from n2m_drake.n2m.data.augment import (
     AugmentConfig,
     ViewSet,
@@ -387,8 +388,7 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
-@contextlib.contextmanager
-def one_thread_beside_workers(num_workers: int) -> Iterator[None]:
+def one_thread_beside_workers(num_workers: int) -> contextlib.AbstractContextManager[None]:
     """Run torch on one thread in this process while `num_workers` > 0 loader workers share
     the cores (restored afterwards).
 
@@ -396,13 +396,7 @@ def one_thread_beside_workers(num_workers: int) -> Iterator[None]:
     of a core (mostly spin-waiting between the many small ops), so the two loader workers got
     ~0.9 core between them and loading, not the model, set the pace.
     """
-    previous = torch.get_num_threads()
-    if num_workers > 0:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
+    return torch_threads(1 if num_workers > 0 else None)
 
 
 def make_dataloader(
