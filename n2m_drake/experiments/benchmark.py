@@ -188,6 +188,7 @@ def run(args, command: str) -> dict:
     # Seeds outer, policies inner: an interrupted run has every policy at about the same
     # number of seeds, and the results so far are written after each run.
     runs = {policy_label(policy): [] for policy in args.policies}
+    build_costs = costs(args.task, args.policies, args.checkpoint, "n2m" in args.predictors)
     result: dict = {}
     for k in range(seeds):
         for policy in args.policies:
@@ -218,7 +219,7 @@ def run(args, command: str) -> dict:
                 "trials": trials,
                 "base_seeds": [reposition.DEFAULT_SEED + j for j in range(seeds)],
                 "aggregate": aggregate({p: rs for p, rs in runs.items() if rs}, args.predictors),
-                "costs": costs(args.task, args.policies, args.checkpoint, "n2m" in args.predictors),
+                "costs": build_costs,
                 "wall_time_s": sum(r["wall_time_s"] for rs in runs.values() for r in rs),
             }
             write_json(out_dir / "results.json", result)

@@ -145,18 +145,6 @@ def bench_n2m_forward(
 DEFAULT_CHECKPOINT = "artifacts/checkpoints/pick.pt"
 
 
-def _time_predictions(inference: N2MInference, observations: list, repeats: int):
-    """`repeats` predictions cycling through `observations` after one warm-up: the results
-    and each call's process CPU time (ms)."""
-    inference.predict(*observations[0])
-    results, cpu_ms = [], []
-    for i in range(repeats):
-        c0 = time.process_time()
-        results.append(inference.predict(*observations[i % len(observations)]))
-        cpu_ms.append((time.process_time() - c0) * 1e3)
-    return results, cpu_ms
-
-
 def bench_n2m_inference(
     checkpoint: str | None = DEFAULT_CHECKPOINT,
     repeats: int = 200,
@@ -190,7 +178,12 @@ def bench_n2m_inference(
             for nav in task_area_poses(reference, p_target, seed, poses_per_scene):
                 station.set_base_pose(context, nav)
                 observations.append((station.capture_cloud(context), np.asarray(nav)))
-        results, cpu_ms = _time_predictions(inference, observations, repeats)
+        inference.predict(*observations[0])  # warm-up
+        results, cpu_ms = [], []
+        for i in range(repeats):
+            c0 = time.process_time()
+            results.append(inference.predict(*observations[i % len(observations)]))
+            cpu_ms.append((time.process_time() - c0) * 1e3)
         out = {
             "inference_ms_median": statistics.median(r.timing_ms["total"] for r in results),
             "inference_ms_p90": _p90([r.timing_ms["total"] for r in results]),

@@ -225,6 +225,7 @@ def evaluate(
         # navigation pose should give (nearly) the same world pose (a side the robot cannot
         # stand at, or from which the camera does not see the target, is left out).
         nav, base = navs[0], first_real
+        base_sigma = _position_sigma(base)
         p_WTarget = task.target_position(station, context)
         for side in (-1.0, 1.0):
             moved = offset_pose(nav, 0.0, side * SHIFT_M)
@@ -239,7 +240,7 @@ def evaluate(
             # Signed: the part of the move along the capture offset (a leak follows it).
             offset = (moved[:2] - nav[:2]) / SHIFT_M
             follows.append(float(np.dot(shifted.X_WB[:2] - base.X_WB[:2], offset)))
-            sigmas.append(_position_sigma(base))
+            sigmas.append(base_sigma)
 
     def med(key):
         return float(statistics.median(row[key] for row in rows))

@@ -351,14 +351,14 @@ def main(argv: list[str] | None = None) -> Path:
         commands = json.loads(commands_file.read_text())
     else:  # a run made before runs recorded their commands
         commands = ["(the command that made this run was not recorded)"] if resume else []
-    write_json(commands_file, [*commands, command])
+    commands = [*commands, command]
+    write_json(commands_file, commands)
     metrics = train(config, run_dir, progress=not args.no_progress, resume=resume)
     if args.copy_to is not None:
         args.copy_to.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.copy_to.with_name(f".{args.copy_to.name}.tmp")
         shutil.copyfile(run_dir / CHECKPOINT_BEST, tmp)
         tmp.replace(args.copy_to)
-        commands = json.loads(commands_file.read_text())
         write_json(
             args.copy_to.with_suffix(".metrics.json"),
             metrics | {"command": commands[0], "commands": commands},
