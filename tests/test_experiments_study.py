@@ -75,6 +75,17 @@ def test_aggregation_over_seeds_of_hand_made_runs():
     assert "| reachability (reference) | — | 0.50 | 10 | | | |" in lines
 
 
+def test_the_table_keeps_the_run_order_after_a_json_round_trip():
+    rows = [_row("5", 0, 0.2), _row("10", 0, 0.9), _row("70", 0, 1.0)]
+    agg = study.aggregate("data_efficiency", rows, None)
+    result = json.loads(
+        json.dumps({"aggregate": agg, "factor": "n", "runs": rows}, sort_keys=True)
+    )  # as write_json stores it
+    assert list(result["aggregate"]["values"]) == ["10", "5", "70"]
+    body = [line.split(" |")[0] for line in study.table(result)[2:]]
+    assert body == ["| 5", "| 10", "| 70"]
+
+
 def _fake_reposition(calls):
     def run(task, predictors, trials, seed, policy, **kw):
         calls.append((predictors, kw["output"].name))

@@ -10,6 +10,14 @@ import numpy as np
 from n2m_drake.runs import write_png
 
 
+def ordered_values(result: dict) -> list[str]:
+    """The study's values in its run order (value-major, as planned): its JSON is written
+    with sorted keys, which would put "10" before "5"."""
+    values = result["aggregate"]["values"]
+    in_runs = dict.fromkeys(r["value"] for r in result.get("runs", []) if r["value"] in values)
+    return [*in_runs, *(v for v in values if v not in in_runs)]
+
+
 def table(result: dict) -> list[str]:
     agg, factor = result["aggregate"], result["factor"]
     lines = [
@@ -17,7 +25,8 @@ def table(result: dict) -> list[str]:
         "training (min) | best val NLL |",
         "|---|---|---|---|---|---|---|",
     ]
-    for value, v in agg["values"].items():
+    for value in ordered_values(result):
+        v = agg["values"][value]
         if v["success_mean"] is None:
             cell = "—"
         else:
@@ -76,7 +85,7 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     agg = result["aggregate"]
-    values = [v for v, e in agg["values"].items() if e["success_mean"] is not None]
+    values = [v for v in ordered_values(result) if agg["values"][v]["success_mean"] is not None]
     fig, ax = plt.subplots(figsize=(4.8, 3.2))
     if result["numeric"]:
         x = np.array([float(v) for v in values])
