@@ -65,6 +65,22 @@ def write_json(path: str | Path, obj) -> None:
     write_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def read_manifest_json(path: Path, format_version: int, error: type[Exception], kind: str) -> dict:
+    """The JSON object at ``path`` whose ``format_version`` is ``format_version``, else
+    ``error`` with the reason (missing: "no manifest (is this a <kind> directory?)",
+    unparsable, not an object, or another version)."""
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise error(f"{path}: no manifest (is this a {kind} directory?)") from e
+    except json.JSONDecodeError as e:
+        raise error(f"{path}: corrupt manifest ({e})") from e
+    version = manifest.get("format_version") if isinstance(manifest, dict) else None
+    if version != format_version:
+        raise error(f"{path}: format_version {version!r}, this code reads {format_version}")
+    return manifest
+
+
 def flatten_dict(d, prefix: str = "") -> dict:
     """Nested mappings → one level with dotted keys ({"a": {"b": 1}} → {"a.b": 1})."""
     out = {}

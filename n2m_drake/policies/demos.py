@@ -27,7 +27,6 @@ key            shape, dtype      meaning
 from __future__ import annotations
 
 import io
-import json
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from n2m_drake.cli import UserError
-from n2m_drake.runs import write_atomic, write_json
+from n2m_drake.runs import read_manifest_json, write_atomic, write_json
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -178,18 +177,7 @@ class DemoWriter:
 
 def read_manifest(root: str | Path) -> dict:
     """Reads and checks ``manifest.json``; raises DemoFormatError with the reason."""
-    path = Path(root) / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise DemoFormatError(f"{path}: no manifest (is this a demo directory?)") from e
-    except json.JSONDecodeError as e:
-        raise DemoFormatError(f"{path}: corrupt manifest ({e})") from e
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise DemoFormatError(
-            f"{path}: format_version {manifest.get('format_version')!r}, expected {FORMAT_VERSION}"
-        )
-    return manifest
+    return read_manifest_json(Path(root) / MANIFEST, FORMAT_VERSION, DemoFormatError, "demo")
 
 
 def load_demos(root: str | Path, *, successful_only: bool = True, skip_corrupt: bool = False):

@@ -67,6 +67,9 @@ def test_bad_manifest_and_shapes(tmp_path):
     (tmp_path / "manifest.json").write_text("{not json")
     with pytest.raises(DemoFormatError, match="corrupt manifest"):
         read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("[1, 2]")  # JSON, but not a manifest
+    with pytest.raises(DemoFormatError, match="format_version None"):
+        read_manifest(tmp_path)
     with pytest.raises(DemoFormatError, match="actions"):
         Episode(
             images=np.zeros((3, 8, 8, 3), np.uint8),

@@ -51,7 +51,7 @@ from n2m_drake.cli import UserError
 from n2m_drake.n2m.data.render import CameraModel
 from n2m_drake.perception.camera import CameraIntrinsics
 from n2m_drake.perception.cloud import PointCloudXYZRGB
-from n2m_drake.runs import write_atomic, write_json
+from n2m_drake.runs import read_manifest_json, write_atomic, write_json
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -235,19 +235,7 @@ class RolloutWriter:
 
 def read_manifest(root: str | Path) -> dict:
     """Reads and checks ``manifest.json``; raises RolloutFormatError with the reason."""
-    path = Path(root) / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise RolloutFormatError(f"{path}: no manifest (is this a rollout directory?)") from e
-    except json.JSONDecodeError as e:
-        raise RolloutFormatError(f"{path}: corrupt manifest ({e})") from e
-    if not isinstance(manifest, dict) or manifest.get("format_version") != FORMAT_VERSION:
-        version = manifest.get("format_version") if isinstance(manifest, dict) else None
-        raise RolloutFormatError(
-            f"{path}: format_version {version!r}, this code reads {FORMAT_VERSION}"
-        )
-    return manifest
+    return read_manifest_json(Path(root) / MANIFEST, FORMAT_VERSION, RolloutFormatError, "rollout")
 
 
 def load_rollouts(
