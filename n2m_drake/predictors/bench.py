@@ -153,7 +153,8 @@ def reachability_validation(seeds=range(10), num_area_poses: int = 300) -> dict:
     each prediction and from one task-area pose judged infeasible, with the trial's seed."""
     from n2m_drake.policies.rollout import StartPose, rollout
     from n2m_drake.predictors.config import Reachability
-    from n2m_drake.predictors.reachability import PandaArm, ReachabilityPredictor
+    from n2m_drake.predictors.panda_kinematics import PandaArm
+    from n2m_drake.predictors.reachability import ReachabilityPredictor
 
     arm = PandaArm()
     predictors = {

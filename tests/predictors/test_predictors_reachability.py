@@ -8,14 +8,9 @@ from pydrake.systems.framework import DiagramBuilder
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.predictors import Observation, make_predictor
 from n2m_drake.predictors.config import Reachability
+from n2m_drake.predictors.panda_kinematics import PandaArm, tcp_rotations
 from n2m_drake.predictors.reach_targets import in_region_facing, reach_targets, task_names
-from n2m_drake.predictors.reachability import (
-    PandaArm,
-    ReachabilityPredictor,
-    _to_world,
-    drake_cross_check,
-    tcp_rotations,
-)
+from n2m_drake.predictors.reachability import ReachabilityPredictor, _to_world, drake_cross_check
 from n2m_drake.predictors.system import PredictorSystem
 from n2m_drake.tasks.regions import offset_pose
 
