@@ -12,13 +12,11 @@ unknown keys, bad tags, wrong scalar types, out-of-range values and model files
 that cannot be resolved.
 """
 
-import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
 from pydrake.common.schema import Transform
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.geometry import LightParameter, RenderEngineVtkParams
@@ -31,6 +29,7 @@ from n2m_drake.paths import repo_path
 from n2m_drake.planning.config import BasePlannerConfig
 from n2m_drake.predictors.config import N2M, MobiPi, PredictorConfig, Stay
 from n2m_drake.sequence.config import SequenceConfig, sequence_problems
+from n2m_drake.yaml_schema import precheck_yaml
 
 TASKS = ("pick", "drop", "close_drawer", "close_door", "pick_drop")
 ARM_NUM_JOINTS = 7
@@ -313,7 +312,7 @@ def load_scenario(*, filename: str | Path | None = None, data: str | None = None
             found = "is a folder" if Path(filename).is_dir() else "does not exist"
             raise ScenarioError(f"{source} {found} (the scenarios are diagrams/*.yaml)")
         raw_text = Path(filename).read_text() if "filename" in kwargs else data
-        _precheck_yaml(raw_text, Scenario, source)
+        precheck_yaml(raw_text, Scenario, source, ScenarioError)
         try:
             scenario = yaml_load_typed(
                 schema=Scenario, defaults=scenario, retain_map_defaults=True, **kwargs
@@ -329,107 +328,6 @@ def scenario_to_yaml(scenario: Scenario) -> str:
     from pydrake.common.yaml import yaml_dump_typed
 
     return yaml_dump_typed(scenario)
-
-
-class _TagTolerantLoader(yaml.SafeLoader):
-    """A SafeLoader that keeps ``!Tag`` nodes as dicts tagged with their name."""
-
-
-def _construct_tagged(loader, tag_suffix, node):
-    if isinstance(node, yaml.MappingNode):
-        value = loader.construct_mapping(node, deep=True)
-    elif isinstance(node, yaml.SequenceNode):
-        value = loader.construct_sequence(node, deep=True)
-    else:
-        value = loader.construct_scalar(node)
-    return _Tagged(tag_suffix, value)
-
-
-_TagTolerantLoader.add_multi_constructor("!", _construct_tagged)
-
-
-@dataclass
-class _Tagged:
-    tag: str
-    value: typing.Any
-
-
-_SCALARS = {float: (int, float), int: (int,), str: (str,), bool: (bool,)}
-
-
-def _precheck_yaml(text: str, schema: type, source: str) -> None:
-    """Checks the raw YAML against our own dataclasses so errors name the field.
-
-    Drake's loader reports, e.g., ``invalid literal for int()`` without saying
-    where; this pass walks our dataclass fields (Drake-bound structs are left
-    to Drake) and raises ScenarioError with a dotted path.
-    """
-    try:
-        tree = yaml.load(text, Loader=_TagTolerantLoader)
-    except yaml.YAMLError as e:
-        raise ScenarioError(f"{source}: not valid YAML{_yaml_problem(e)}") from e
-    if tree is None:
-        return
-    if not isinstance(tree, dict):
-        raise ScenarioError(f"{source}: the top level must be a mapping of Scenario fields")
-    _check_node(tree, schema, "", source)
-
-
-def _yaml_problem(error: yaml.YAMLError) -> str:
-    """' at line L, column C: <problem>' of a PyYAML error (its text spans several lines)."""
-    mark = getattr(error, "problem_mark", None)
-    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-    problem = getattr(error, "problem", None) or str(error).splitlines()[0]
-    context = getattr(error, "context", None)
-    return f"{where}: {problem}" + (f" ({context})" if context else "")
-
-
-def _check_node(node, hint, path: str, source: str) -> None:
-    origin = typing.get_origin(hint)
-    where = path or "<root>"
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(node, dict):
-            raise ScenarioError(
-                f"{source}: field '{where}' must be a mapping of {hint.__name__} fields, "
-                f"got {node!r}"
-            )
-        hints = typing.get_type_hints(hint)
-        for key, value in node.items():
-            if key not in hints:
-                known = ", ".join(sorted(hints))
-                raise ScenarioError(
-                    f"{source}: unknown field '{_join(path, key)}' in {hint.__name__} "
-                    f"(known fields: {known})"
-                )
-            _check_node(value, hints[key], _join(path, key), source)
-    elif origin is list:
-        if not isinstance(node, list):
-            raise ScenarioError(f"{source}: field '{where}' must be a list, got {node!r}")
-        (item_hint,) = typing.get_args(hint)
-        for i, item in enumerate(node):
-            _check_node(item, item_hint, f"{where}[{i}]", source)
-    elif origin is typing.Union and isinstance(node, _Tagged):
-        members = {m.__name__: m for m in typing.get_args(hint) if dataclasses.is_dataclass(m)}
-        if node.tag not in members:
-            raise ScenarioError(
-                f"{source}: field '{where}' has unknown tag !{node.tag}; "
-                f"choose one of {', '.join('!' + m for m in members)}"
-            )
-        _check_node(node.value if node.value != "" else {}, members[node.tag], where, source)
-    elif hint in _SCALARS:
-        if (
-            isinstance(node, _Tagged)
-            or not isinstance(node, _SCALARS[hint])
-            or (hint is not bool and isinstance(node, bool))
-        ):
-            raise ScenarioError(
-                f"{source}: field '{where}' must be of type {hint.__name__}, got {node!r}"
-            )
-    # Anything else (Drake-bound structs, unions) is validated by Drake's loader.
-
-
-def _join(path: str, key: str) -> str:
-    return f"{path}.{key}" if path else str(key)
 
 
 def validate_scenario(scenario: Scenario) -> None:
