@@ -31,6 +31,11 @@ Reported:
   spread (``mode_sigma_m``: √(tr Σ_xy / 2) of the mode nearest the chosen pose); a broad
   preference (a policy that succeeds over a wide region) leaves the mode loosely pinned, and
   its moves are then a small fraction of σ;
+- the same moves measured against the mode's own shape: a preference is often a ridge (long
+  along one axis, narrow across it: ``mode_sigma_major_m`` / ``_minor_m``, the square roots of
+  Σ_xy's eigenvalues), along which a move costs the policy little. ``*_mahalanobis_median``
+  is a move's Mahalanobis length under the mode's world-frame Σ_xy, ``*_across_m_median`` its
+  part along the narrow axis, for both the capture shift and the render gap;
 - ``collision_free_fraction``, the inference time, the mixture weights (by decreasing weight),
   the modes chosen (``chosen_mode_counts``, nearest reference) and, for K ≥ 2, the distance
   between the two heaviest modes.
@@ -112,12 +117,33 @@ def _pose_errors(rollout, chosen_W, all_success_T, reference_W) -> dict:
     return row
 
 
-def _position_sigma(result) -> float:
-    """The position spread (m), √(tr Σ_xy / 2), of the mode nearest the chosen pose (the
-    heaviest unless a lighter mode's footprint was the free one)."""
+def _mode_covariance_W(result, X_WB: np.ndarray) -> np.ndarray:
+    """The world-frame position covariance Σ_xy (2, 2) of the mode nearest the chosen pose
+    (the heaviest unless a lighter mode's footprint was the free one). The mixture lives in
+    the frame of the base pose `X_WB` the cloud was seen from: Σ_W = R Σ_B Rᵀ."""
     nearest = int(np.argmin(np.linalg.norm(result.means_W[:, :2] - result.X_WB[:2], axis=1)))
-    covariance = np.asarray(result.covariances[nearest])
-    return float(np.sqrt(0.5 * (covariance[0, 0] + covariance[1, 1])))
+    c, s = np.cos(X_WB[2]), np.sin(X_WB[2])
+    R = np.array([[c, -s], [s, c]])
+    return R @ np.asarray(result.covariances[nearest])[:2, :2] @ R.T
+
+
+def _spread(covariance_W: np.ndarray) -> dict:
+    """σ = √(tr Σ / 2) and the spreads along the preference's narrow and long axes (m)."""
+    minor, major = np.sqrt(np.maximum(np.linalg.eigvalsh(covariance_W), 0.0))
+    return {
+        "mode_sigma_m": float(np.sqrt(0.5 * np.trace(covariance_W))),
+        "mode_sigma_minor_m": float(minor),
+        "mode_sigma_major_m": float(major),
+    }
+
+
+def _move_in_spread(move_W: np.ndarray, covariance_W: np.ndarray) -> tuple[float, float]:
+    """A position move (2,) measured against a mode's Σ_xy: its Mahalanobis length (a move
+    along a long, flat ridge of the preference is short) and its part across the ridge (m,
+    along the narrow axis)."""
+    _, V = np.linalg.eigh(covariance_W)  # ascending: column 0 is the narrow axis
+    mahalanobis = float(np.sqrt(move_W @ np.linalg.solve(covariance_W, move_W)))
+    return mahalanobis, float(abs(move_W @ V[:, 0]))
 
 
 def _gap(a_W: np.ndarray, b_W: np.ndarray) -> tuple[float, float]:
@@ -167,7 +193,7 @@ def evaluate(
             f"validation split: {sorted(held_out) or 'none'}){hint}"
         )
     task = make_task(manifest["task"])
-    rows, shifts, follows, sigmas = [], [], [], []
+    rows, shifts, follows, sigmas, shift_spreads = [], [], [], [], []
     for rollout in loaded_successes:
         if rollout.index not in held_out:
             continue
@@ -209,6 +235,10 @@ def evaluate(
                 }
             )
             row["render_gap_m"], row["render_gap_deg"] = _gap(real.X_WB, rendered.X_WB)
+            covariance_W = _mode_covariance_W(real, nav)
+            row["render_gap_mahalanobis"], row["render_gap_across_m"] = _move_in_spread(
+                rendered.X_WB[:2] - real.X_WB[:2], covariance_W
+            )
             row["weights"] = [float(w) for w in real.weights]
             if len(real.means_W) > 1:  # how far apart the two best modes are (m)
                 row["mode_separation_m"] = float(
@@ -218,14 +248,15 @@ def evaluate(
                 np.argmin(np.linalg.norm(reference_W[:, :2] - real.X_WB[:2], axis=1))
             )
             row["collision_free"] = bool(real.collision_free)
-            row["mode_sigma_m"] = _position_sigma(real)
+            row.update(_spread(covariance_W))
             row["inference_ms"] = real.timing_ms["total"]
             rows.append(row)
         # The capture-pose check: the same scene captured 0.3 m to either side of the first
         # navigation pose should give (nearly) the same world pose (a side the robot cannot
         # stand at, or from which the camera does not see the target, is left out).
         nav, base = navs[0], first_real
-        base_sigma = _position_sigma(base)
+        base_covariance_W = _mode_covariance_W(base, nav)
+        base_sigma = _spread(base_covariance_W)["mode_sigma_m"]
         p_WTarget = task.target_position(station, context)
         for side in (-1.0, 1.0):
             moved = offset_pose(nav, 0.0, side * SHIFT_M)
@@ -237,6 +268,9 @@ def evaluate(
                 continue
             shifted = inference.predict(station.capture_cloud(context), moved)
             shifts.append(_gap(shifted.X_WB, base.X_WB)[0])
+            shift_spreads.append(
+                _move_in_spread(shifted.X_WB[:2] - base.X_WB[:2], base_covariance_W)
+            )
             # Signed: the part of the move along the capture offset (a leak follows it).
             offset = (moved[:2] - nav[:2]) / SHIFT_M
             follows.append(float(np.dot(shifted.X_WB[:2] - base.X_WB[:2], offset)))
@@ -265,7 +299,17 @@ def evaluate(
         "capture_shift_in_sigmas_median": (
             float(np.median(np.divide(shifts, sigmas))) if shifts else None
         ),
+        "capture_shift_mahalanobis_median": (
+            float(np.median([m for m, _ in shift_spreads])) if shifts else None
+        ),
+        "capture_shift_across_m_median": (
+            float(np.median([a for _, a in shift_spreads])) if shifts else None
+        ),
+        "render_gap_mahalanobis_median": med("render_gap_mahalanobis"),
+        "render_gap_across_m_median": med("render_gap_across_m"),
         "mode_sigma_m_median": med("mode_sigma_m"),
+        "mode_sigma_minor_m_median": med("mode_sigma_minor_m"),
+        "mode_sigma_major_m_median": med("mode_sigma_major_m"),
         "num_draws": num_draws,
         "collision_free_fraction": float(np.mean([row["collision_free"] for row in rows])),
         "inference_ms_median": med("inference_ms"),

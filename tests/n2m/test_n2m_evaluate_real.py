@@ -172,3 +172,28 @@ def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_ro
     assert summary["capture_shift_along_offset_m_mean"] == pytest.approx(0.3, abs=0.02)
     assert summary["mode_sigma_m_median"] == pytest.approx(0.05, rel=0.05)
     assert summary["capture_shift_in_sigmas_median"] == pytest.approx(6.0, rel=0.1)
+    assert summary["capture_shift_mahalanobis_median"] == pytest.approx(6.0, rel=0.1)
+
+
+def test_moves_are_measured_against_the_modes_world_frame_shape():
+    """A ridge-shaped mode (σ 0.2 m along B's x, 0.02 m across), seen from a base facing +y:
+    in the world the ridge runs along y. A 0.2 m move along it is one σ; 0.02 m across it
+    is one σ too, and only the latter counts as across."""
+    from types import SimpleNamespace
+
+    result = SimpleNamespace(
+        X_WB=np.array([1.0, 2.0, 0.0]),
+        means_W=np.array([[1.0, 2.0, 0.0], [5.0, 5.0, 0.0]]),
+        covariances=np.array([np.diag([0.2**2, 0.02**2, 0.01]), np.eye(3)]),
+    )
+    X_WB = np.array([0.0, 0.0, np.pi / 2])  # the cloud's base frame: x_B = +y_W
+    covariance_W = evaluate_module._mode_covariance_W(result, X_WB)
+    np.testing.assert_allclose(covariance_W, np.diag([0.02**2, 0.2**2]), atol=1e-12)
+    spread = evaluate_module._spread(covariance_W)
+    assert spread["mode_sigma_minor_m"] == pytest.approx(0.02)
+    assert spread["mode_sigma_major_m"] == pytest.approx(0.2)
+    assert spread["mode_sigma_m"] == pytest.approx(np.sqrt((0.2**2 + 0.02**2) / 2))
+    along = evaluate_module._move_in_spread(np.array([0.0, 0.2]), covariance_W)
+    across = evaluate_module._move_in_spread(np.array([0.02, 0.0]), covariance_W)
+    assert along == pytest.approx((1.0, 0.0), abs=1e-9)
+    assert across == pytest.approx((1.0, 0.02), abs=1e-9)
