@@ -116,8 +116,9 @@ class VoxelGrid:
         positions = np.repeat(self.starts[voxels] - run_starts, counts)
         positions += np.arange(len(positions))
         points = self.order[positions]
-        xyz = np.add.reduceat(self.cloud.xyz[points].astype(np.float64), run_starts, axis=0)
-        rgb = np.add.reduceat(self.cloud.rgb[points].astype(np.int64), run_starts, axis=0)
+        gathered = self.cloud.select(points)
+        xyz = np.add.reduceat(gathered.xyz.astype(np.float64), run_starts, axis=0)
+        rgb = np.add.reduceat(gathered.rgb.astype(np.int64), run_starts, axis=0)
         return _mean_cloud(xyz, rgb, counts)
 
     def _all_means(self) -> PointCloudXYZRGB:

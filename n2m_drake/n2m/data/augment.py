@@ -315,21 +315,24 @@ def make_sample(
     T = random_planar_transform(config, rng)
     X_FW = se2_compose(T, se2_inverse(X_WB_view))
     X_WF = se2_inverse(X_FW)
-    xyz_W = cloud_W.xyz[view_indices]
+    # `take`, not `xyz[indices]`: the same rows, ~10x cheaper for a view's ~45k of S's ~500k
+    # points (the loader's largest cost after rendering).
+    xyz_W = cloud_W.xyz.take(view_indices, axis=0)
     if config.snap_to_pixel_rays:
         if pixels is None or camera is None:
             raise ValueError("make_sample: snap_to_pixel_rays needs the view's pixels and camera")
         X_WC = camera_poses_W(np.asarray(X_WB_view)[None], camera.X_BC)[0]
         xyz_W = snap_to_pixel_rays(xyz_W, pixels, X_WC, camera.intrinsics)
-    rgb = cloud_W.rgb[view_indices]
+    rgb = cloud_W.rgb.take(view_indices, axis=0)
     if config.crop_radius_m is not None or config.crop_min_height_m is not None:
         keep = workspace_mask(xyz_W, X_WB_view, config.crop_radius_m, config.crop_min_height_m)
-        if not keep.any():
+        keep = np.flatnonzero(keep)
+        if len(keep) == 0:
             raise ValueError(
                 f"make_sample: nothing of the view at {np.round(X_WB_view, 3).tolist()} lies "
                 f"within the crop ({config.crop_radius_m} m, above {config.crop_min_height_m} m)"
             )
-        xyz_W, rgb = xyz_W[keep], rgb[keep]
+        xyz_W, rgb = xyz_W.take(keep, axis=0), rgb.take(keep, axis=0)
     xyz_F = se2_apply(X_FW, xyz_W).astype(np.float32)
     if config.voxel_m is not None:
         filtered = voxel_downsample(PointCloudXYZRGB(xyz_F, rgb), config.voxel_m)
@@ -340,8 +343,8 @@ def make_sample(
     else:
         pick = np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
     cloud = np.empty((n, 6), dtype=np.float32)
-    cloud[:, :3] = xyz_F[pick]
-    cloud[:, 3:] = rgb[pick].astype(np.float32) / 255.0
+    cloud[:, :3] = xyz_F.take(pick, axis=0)
+    cloud[:, 3:] = rgb.take(pick, axis=0).astype(np.float32) / 255.0
     if config.position_noise_m > 0:
         noise = rng.standard_normal((n, 3), dtype=np.float32)
         noise *= np.float32(config.position_noise_m)
