@@ -31,7 +31,7 @@ Reported:
   spread (``mode_sigma_m``: √(tr Σ_xy / 2) of the mode nearest the chosen pose); a broad
   preference (a policy that succeeds over a wide region) leaves the mode loosely pinned, and
   its moves are then a small fraction of σ;
-- the same moves measured against the mode's own shape: a preference is often a ridge (long
+- the same moves measured against the mode's own shape: a preference can be a ridge (long
   along one axis, narrow across it: ``mode_sigma_major_m`` / ``_minor_m``, the square roots of
   Σ_xy's eigenvalues), along which a move costs the policy little. ``*_mahalanobis_median``
   is a move's Mahalanobis length under the mode's world-frame Σ_xy, ``*_across_m_median`` its
