@@ -29,7 +29,8 @@ port                            dir   value
 ``head_camera.label_image``     out   ImageLabel16I
 ``head_camera.X_WB``            out   RigidTransform of the camera body
 ``head_camera.point_cloud``     out   PointCloud (world frame, XYZ + RGB,
-                                      robot pixels removed)
+                                      the robot's pixels and those of what
+                                      it holds removed)
 ``policy_camera.rgb_image``     out   ImageRgba8U of the policies' camera (96×96)
 ``plant.state``                 out   full plant state
 ``plant.body_poses``            out   ground-truth body poses (cheat)
@@ -64,10 +65,12 @@ from pydrake.systems.sensors import RgbdSensor
 
 from n2m_drake.control.arm import ArmController
 from n2m_drake.control.base import BaseController
+from n2m_drake.control.ik import TCP_FRAME
 from n2m_drake.models import make_parser
 from n2m_drake.perception.camera import CameraIntrinsics
-from n2m_drake.perception.cameras import add_rgbd_sensor, robot_render_labels
+from n2m_drake.perception.cameras import add_rgbd_sensor, free_body_labels, robot_render_labels
 from n2m_drake.perception.cloud import DepthView, PointCloudXYZRGB
+from n2m_drake.perception.held import HeldObjects
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
 from n2m_drake.perception.stitch import capture_yaws, stitch
 from n2m_drake.scenario import Scenario
@@ -145,15 +148,29 @@ class Station:
         plant.SetFreeBodyPose(plant_context, body, X_WJp.inverse() @ X_WB @ X_BJc)
         plant.SetFreeBodySpatialVelocity(plant_context, body, SpatialVelocity.Zero())
 
-    def capture_cloud(self, root_context: Context) -> PointCloudXYZRGB:
-        """Renders the head camera now (not the sampled image) and returns the world cloud."""
+    def capture_cloud(self, root_context: Context, masked_labels=None) -> PointCloudXYZRGB:
+        """Renders the head camera now (not the sampled image) and returns the world cloud,
+        without the pixels of `masked_labels` (default: the robot and what it holds now,
+        `masked_labels(root_context)`)."""
+        if masked_labels is None:
+            masked_labels = self.masked_labels(root_context)
         sensor_context = self.camera.GetMyContextFromRoot(root_context)
         return self.point_cloud_system.cloud_from_images(
             depth=self.camera.depth_image_32F_output_port().Eval(sensor_context),
             rgba=self.camera.color_image_output_port().Eval(sensor_context),
             label=self.camera.label_image_output_port().Eval(sensor_context),
             X_WB=self.camera.body_pose_in_world_output_port().Eval(sensor_context),
+            masked_labels=masked_labels,
         )
+
+    def body_poses(self, root_context: Context) -> list:
+        """The plant's body poses X_W now (indexed by body index)."""
+        return self.plant.get_body_poses_output_port().Eval(self.plant_context(root_context))
+
+    def masked_labels(self, root_context: Context) -> np.ndarray:
+        """The render labels the head-camera cloud drops now: the robot's own, and those of
+        what the gripper holds (`perception.held`)."""
+        return self.point_cloud_system.masked_labels(self.body_poses(root_context))
 
     def head_depth_view(self, root_context: Context) -> DepthView:
         """The head camera's depth image rendered now, with its world→camera transform (the
@@ -175,8 +192,12 @@ class Station:
         """The local scene cloud S: the robot turns in place and captures N times.
 
         The turn is kinematic, on a scratch copy of the context (the scene is
-        static meanwhile), so the caller's context is untouched.
+        static meanwhile), so the caller's context is untouched. What the gripper holds at
+        the start is masked in every capture of the turn: a free body does not turn with
+        the kinematically set base, it stays where the hand held it (and would otherwise
+        be in S, in front of the pose, unheld).
         """
+        masked_labels = self.masked_labels(root_context)
         scratch = root_context.Clone()
         plant_context = self.plant.GetMyMutableContextFromRoot(scratch)
         q_base = self.plant.GetPositions(plant_context, self.base_instance)
@@ -185,7 +206,7 @@ class Station:
             q = q_base.copy()
             q[2] += yaw
             self.plant.SetPositions(plant_context, self.base_instance, q)
-            clouds.append(self.capture_cloud(scratch))
+            clouds.append(self.capture_cloud(scratch, masked_labels))
         return stitch(clouds, voxel_size_m=self.scenario.perception.stitch_voxel_m)
 
 
@@ -322,9 +343,16 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
     intrinsics = CameraIntrinsics.from_drake(depth_camera.core().intrinsics())
     X_BC = depth_camera.core().sensor_pose_in_camera_body()
     robot_labels = robot_render_labels(plant, scene_graph, (base_instance, arm_instance))
-    cloud_system = builder.AddNamedSystem(
-        "point_cloud", PointCloudSystem(intrinsics, X_BC, robot_labels)
+    tcp = plant.GetFrameByName(TCP_FRAME, arm_instance)
+    held = HeldObjects(
+        grasp_body=int(tcp.body().index()),
+        p_BG=tuple(float(v) for v in tcp.GetFixedPoseInBodyFrame().translation()),
+        candidates=free_body_labels(plant, scene_graph, (base_instance, arm_instance)),
     )
+    cloud_system = builder.AddNamedSystem(
+        "point_cloud", PointCloudSystem(intrinsics, X_BC, robot_labels, held)
+    )
+    builder.Connect(plant.get_body_poses_output_port(), cloud_system.GetInputPort("body_poses"))
     for src, dst in (
         ("depth_image_32f", "depth_image"),
         ("color_image", "color_image"),

@@ -14,8 +14,8 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.tree import JacobianWrtVariable
 
 from n2m_drake.control.base import wrap_angle
+from n2m_drake.control.ik import TCP_FRAME
 
-TCP_FRAME = "panda_hand_tcp"
 # Top-down TCP orientation at yaw 0: TCP z along −B_z, x along B_x.
 R_DOWN = RotationMatrix(np.diag([1.0, -1.0, -1.0]))
 

@@ -1,8 +1,10 @@
-"""Drake adapters for the RGB-D sensors: build one from a CameraConfig, robot labels."""
+"""Drake adapters for the RGB-D sensors: build one from a CameraConfig; the render labels of
+the robot and of the free bodies it could hold."""
 
 from __future__ import annotations
 
 from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
+from pydrake.multibody.tree import JointIndex
 from pydrake.systems.sensors import RgbdSensor, RgbdSensorDiscrete
 
 
@@ -57,12 +59,38 @@ def renderer_params(camera_config) -> RenderEngineVtkParams:
 
 def robot_render_labels(plant, scene_graph, instances) -> list[int]:
     """Render labels of the robot's visual geometry (masked out of point clouds)."""
-    inspector = scene_graph.model_inspector()
     labels = set()
     for instance in instances:
         for body_index in plant.GetBodyIndices(instance):
-            for geometry_id in plant.GetVisualGeometriesForBody(plant.get_body(body_index)):
-                props = inspector.GetPerceptionProperties(geometry_id)
-                if props is not None and props.HasProperty("label", "id"):
-                    labels.add(int(props.GetProperty("label", "id")))
+            labels |= _body_labels(plant, scene_graph, body_index)
     return sorted(labels)
+
+
+FreeBodyLabels = tuple[tuple[int, tuple[int, ...]], ...]
+
+
+def free_body_labels(plant, scene_graph, robot_instances) -> FreeBodyLabels:
+    """(body index, render labels) of every free body outside `robot_instances`: a body whose
+    joint to its parent has 6 degrees of freedom (world-floating, for which the finalized
+    plant has added a joint, or hung from a frame such as the pick table's top), i.e. what
+    the gripper could pick up and carry."""
+    robot = {int(i) for i in robot_instances}
+    free = []
+    for index in range(plant.num_joints()):
+        joint = plant.get_joint(JointIndex(index))
+        body = joint.child_body()
+        if joint.num_velocities() == 6 and int(body.model_instance()) not in robot:
+            labels = _body_labels(plant, scene_graph, body.index())
+            if labels:
+                free.append((int(body.index()), tuple(sorted(labels))))
+    return tuple(sorted(free))
+
+
+def _body_labels(plant, scene_graph, body_index) -> set[int]:
+    inspector = scene_graph.model_inspector()
+    labels = set()
+    for geometry_id in plant.GetVisualGeometriesForBody(plant.get_body(body_index)):
+        props = inspector.GetPerceptionProperties(geometry_id)
+        if props is not None and props.HasProperty("label", "id"):
+            labels.add(int(props.GetProperty("label", "id")))
+    return labels

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from n2m_drake.control.ik import TCP_FRAME
 from n2m_drake.models import MODELS_DIR
 from n2m_drake.scenario import ArmConfig
 
@@ -21,7 +22,6 @@ HOME_Q = np.array(ArmConfig().home_q)
 # models/robot/mobile_base.sdf: frame arm_mount, where the station welds panda_link0.
 ARM_MOUNT_Z_M = 0.40
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
-TCP_FRAME = "panda_hand_tcp"
 # Link groups in chain order; the fingers count as the hand.
 _GROUPS = [f"panda_link{i}" for i in range(8)] + ["panda_hand"]
 JOINT_MARGIN_RAD = 0.02

@@ -25,6 +25,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import ContactResults
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from n2m_drake.control.ik import TCP_FRAME
 from n2m_drake.perception.cloud import DepthView
 from n2m_drake.planning.ompl_planner import BasePlanner
 from n2m_drake.planning.trajectory import Limits, time_parameterize
@@ -47,7 +48,6 @@ from n2m_drake.sequence.core import (
 from n2m_drake.tasks.base import MANIPULATING_BODIES
 
 NAV_STREAM = 21
-TCP_FRAME = "panda_hand_tcp"
 ARM_HOME_TOLERANCE_RAD = 0.03
 CHANGE_RADIUS_M = 1.0
 

@@ -35,13 +35,13 @@ from __future__ import annotations
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
+from n2m_drake.control.ik import TCP_FRAME
 from n2m_drake.policies.expert import Keyframe, KeyframeExpert
 from n2m_drake.station import FINGER_JOINTS
 from n2m_drake.tasks.base import Task, TaskMonitor, TaskStatus
 from n2m_drake.tasks.pick import BOX_BODY, GRASP_ABOVE_CENTER_M, X_BO_from_poses
 
 OPENING_FRAME = "opening_center"
-TCP_FRAME = "panda_hand_tcp"
 BOX_HALF_HEIGHT_M = 0.05
 BOX_HALF_THICKNESS_M = 0.025
 # Each finger this far open at reset: 0.2 mm clear of the box, so the start is

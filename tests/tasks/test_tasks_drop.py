@@ -8,6 +8,7 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.analysis import Simulator
 
+from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.policies.rollout import (
     RESET_STREAM,
     StartPose,
@@ -172,3 +173,48 @@ def test_in_pick_drop_layout_the_box_starts_in_the_gripper_too():
     X_TO = _box_in_tcp(station, context)
     assert np.linalg.norm(X_TO.translation()) < 0.05
     assert start_in_collision(station, context) is None
+
+
+def _points_near(cloud, p_W, radius_m):
+    return int((np.linalg.norm(cloud.xyz - np.asarray(p_W), axis=1) < radius_m).sum())
+
+
+def test_the_box_in_the_hand_is_masked_from_head_camera_clouds_like_the_robot():
+    """In the hand, the box is part of the robot for perception: gone from the on-demand
+    capture, from the diagram's point_cloud port and from the stitched S (whose re-rendered
+    views would otherwise show a box in front of every capture pose); the same box lying on
+    the pick table, away from the hand, stays in the cloud."""
+    task = make_task("drop")
+    station, _, diagram = build_rollout(task, _Wait(), seed=4, layout="pick_drop")
+    context = diagram.CreateDefaultContext()
+    (pose,) = task.reference_poses(station, context)
+    place_robot(task, station, context, pose, 4)
+    plant, plant_context = station.plant, station.plant_context(context)
+    box = plant.GetBodyByName(BOX_BODY)
+    p_WBox = plant.EvalBodyPoseInWorld(plant_context, box).translation()
+    box_labels = station.masked_labels(context)
+    assert len(box_labels) > len(station.point_cloud_system.masked_labels())
+    assert _points_near(station.capture_cloud(context), p_WBox, 0.08) == 0
+    port = station.diagram.GetOutputPort("head_camera.point_cloud")
+    cloud = PointCloudXYZRGB.from_drake(port.Eval(station.diagram.GetMyContextFromRoot(context)))
+    assert _points_near(cloud, p_WBox, 0.08) == 0
+    assert _points_near(station.capture_stitched_cloud(context), p_WBox, 0.08) == 0
+    # The camera sees the box there: without the mask, its points are in the cloud.
+    depth = station.camera.depth_image_32F_output_port()
+    sensor_context = station.camera.GetMyContextFromRoot(context)
+    unmasked = station.point_cloud_system.cloud_from_images(
+        depth.Eval(sensor_context),
+        station.camera.color_image_output_port().Eval(sensor_context),
+        station.camera.label_image_output_port().Eval(sensor_context),
+        station.camera.body_pose_in_world_output_port().Eval(sensor_context),
+        masked_labels=station.point_cloud_system.masked_labels(),  # the robot's only
+    )
+    assert _points_near(unmasked, p_WBox, 0.08) > 20
+
+    # On the table, in view of the camera: not held, not masked.
+    X_WTable = plant.GetFrameByName("top_center").CalcPoseInWorld(plant_context)
+    X_WBox = X_WTable @ RigidTransform([0.0, 0.0, 0.05])
+    station.set_free_body_pose_in_world(context, BOX_BODY, X_WBox)
+    np.testing.assert_array_equal(
+        station.masked_labels(context), station.point_cloud_system.masked_labels()
+    )

@@ -8,7 +8,6 @@ import numpy as np
 
 from n2m_drake.n2m.data.render import CameraModel, planar_to_matrix4
 from n2m_drake.n2m.data.rollouts import SceneCapture
-from n2m_drake.perception.cameras import robot_render_labels
 from n2m_drake.perception.stitch import stitch
 from n2m_drake.policies.rollout import place_robot, task_area_poses
 
@@ -50,9 +49,8 @@ def capture_scene(
     X_WB = station.base_pose(context)
     X_BC = np.linalg.solve(planar_to_matrix4(X_WB), X_WC.GetAsMatrix4())
     labels = np.asarray(station.camera.label_image_output_port().Eval(sensor_context).data)
-    robot = robot_render_labels(
-        station.plant, station.scene_graph, (station.base_instance, station.arm_instance)
-    )
+    # The robot's own pixels and those of what it holds: both hide the scene behind them.
+    robot = station.masked_labels(context)
     config = station.scenario.head_camera
     camera = CameraModel(
         intrinsics=station.intrinsics,
