@@ -56,6 +56,19 @@ randomization:
   x_m: [-0.5, 0.5]
   y_m: [-0.3, 0.3]
   yaw_deg: [-30.0, 30.0]
+appearance:
+- model: table
+  hue: [0.0, 1.0]
+  saturation: [0.0, 0.7]
+  value: [0.25, 0.95]
+- model: trash_bin
+  hue: [0.0, 1.0]
+  saturation: [0.0, 0.7]
+  value: [0.25, 0.95]
+- model: room
+  hue: [0.0, 1.0]
+  saturation: [0.0, 0.7]
+  value: [0.25, 0.95]
 plant_config:
   time_step: 0.002
   use_sampled_output_ports: true
