@@ -14,7 +14,8 @@ def ordered_values(result: dict) -> list[str]:
     """The study's values in its run order (value-major, as planned): its JSON is written
     with sorted keys, which would put "10" before "5"."""
     values = result["aggregate"]["values"]
-    in_runs = dict.fromkeys(r["value"] for r in result.get("runs", []) if r["value"] in values)
+    run_values = (run.get("value") for run in result.get("runs", []))
+    in_runs = dict.fromkeys(v for v in run_values if v in values)
     return [*in_runs, *(v for v in values if v not in in_runs)]
 
 
