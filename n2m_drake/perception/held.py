@@ -6,8 +6,9 @@ the sequence's box after its pick — is not a robot body, so without this it st
 cloud: a box floating in front of the base in every real capture, and, in the stitched scene
 S an N2M rollout records (captured at several task-area poses, the box in the hand at each),
 one copy per capture pose, which the augmentation then re-renders at places no real view has
-it. That was drop's whole train/run-time gap (measured: ~120 points at each capture pose's
-(0.23, 0, 0.83) m in every drop S).
+it. That was most of drop's train/run-time gap (measured: ~120 points at each capture pose's
+(0.23, 0, 0.83) m in every drop S; masked, drop's real-vs-re-rendered prediction gap fell from
+0.117 to 0.045 m).
 
 `HeldObjects` decides, from the body poses, which free bodies are in the hand now: a free body
 (one with a 6-dof joint, outside the robot) whose origin lies within `radius_m` of the grasp
