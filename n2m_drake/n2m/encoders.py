@@ -25,8 +25,10 @@ machine, no tcmalloc (`bench.bench_n2m_forward`): batch-1 forward ≈ 6.5 ms of 
 training ≈ 95 samples per CPU-second; the (64, 128, 128) tokenizer cost ~1.4x more.
 
 Choices: LayerNorm instead of BatchNorm keeps batch-1 inference and small training
-batches consistent; attention is written out (see `TransformerBlock`); max-pooling uses
-`max` when training and `amax` at inference (see `max_pool`).
+batches consistent; attention is written out (see `TransformerBlock`); max-pooling is
+`amax` with a cheaper backward (see `max_pool`); in training, the tokenizer's second MLP
+applies its first layer to the per-point and the pooled features separately (see
+`PointBertEncoder.tokenize`).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
+from torch.nn.functional import linear
 
 from n2m_drake.n2m.grouping import CloudGroups, GroupLevel
 
@@ -132,12 +135,35 @@ def _mlp(in_dim: int, dims: tuple[int, ...], last_activation: bool = True) -> nn
     return nn.Sequential(*layers)
 
 
+class _MaxPool(torch.autograd.Function):
+    """`amax` over a dim whose backward is one compare and one select: the gradient goes to
+    the maxima, split evenly among tied ones (amax's documented gradient). Measured on the
+    tokenizer's (32, 64, 32, 128) bf16 activations, one thread: `max(dim)` (values and
+    indices, then a scatter) ~23 + 31 ms forward + backward, autograd's `amax` ~3 + 76 ms,
+    this ~3 + ~15 ms. Ties are not rare in bf16 (~1 % of the pooled (group, channel) pairs)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, dim: int, keepdim: bool) -> Tensor:
+        y = x.amax(dim=dim, keepdim=True)
+        ctx.save_for_backward(x, y)
+        ctx.dim = dim
+        return y if keepdim else y.squeeze(dim)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        x, y = ctx.saved_tensors
+        if grad.ndim < x.ndim:
+            grad = grad.unsqueeze(ctx.dim)
+        hit = x == y
+        ties = hit.sum(dim=ctx.dim, keepdim=True, dtype=grad.dtype)
+        return torch.where(hit, grad / ties, 0), None, None
+
+
 def max_pool(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:
-    """Max over `dim`. With autograd on, `max` (whose backward scatters through the argmax)
-    trains ~2x faster than `amax` (whose backward compares against the result with
-    several copies); without autograd `amax` skips computing indices."""
+    """Max over `dim`: the same values as `amax`, with `_MaxPool`'s cheaper backward when
+    autograd needs one (without it, plain `amax`, which skips computing indices)."""
     if torch.is_grad_enabled() and x.requires_grad:
-        return x.max(dim=dim, keepdim=keepdim).values
+        return _MaxPool.apply(x, dim, keepdim)
     return x.amax(dim=dim, keepdim=keepdim)
 
 
@@ -233,9 +259,26 @@ class PointBertEncoder(PointEncoder):
         nbrs = gather_points(points, groups.neighbors[0])  # (B, G, k, 6)
         local = (nbrs[..., :3] - centers.unsqueeze(2)) / self.config.local_scale_m
         f = self.first_mlp(torch.cat([local, nbrs[..., 3:] - 0.5], dim=-1))
-        g = max_pool(f, dim=2, keepdim=True).expand_as(f)
-        tokens = max_pool(self.second_mlp(torch.cat([f, g], dim=-1)), dim=2)
-        return tokens, centers
+        g = max_pool(f, dim=2, keepdim=True)  # (B, G, 1, h2)
+        if torch.is_grad_enabled():
+            h = self._second_mlp_split(f, g)
+        else:
+            h = self.second_mlp(torch.cat([f, g.expand_as(f)], dim=-1))
+        return max_pool(h, dim=2), centers
+
+    def _second_mlp_split(self, f: Tensor, g: Tensor) -> Tensor:
+        """`second_mlp(cat([f, g expanded]))`, with its first layer W [f; g] + b computed as
+        W_f f + (W_g g + b): the pooled half once per group, not once per neighbour. The same
+        function in exact arithmetic, half that layer's work and no concatenated copy: a
+        training step ~10 % cheaper (one thread, batch 32). Only with autograd on: under bf16
+        the two GEMMs round differently from the one, and inference keeps the one-GEMM form
+        so that a checkpoint's poses stay what they were."""
+        first = self.second_mlp[0]
+        h2 = f.shape[-1]
+        h = linear(f, first.weight[:, :h2]) + linear(g, first.weight[:, h2:], first.bias)
+        for layer in self.second_mlp[1:]:
+            h = layer(h)
+        return h
 
     def forward(self, points: Tensor, groups: CloudGroups) -> Tensor:
         tokens, centers = self.tokenize(points, groups)

@@ -10,6 +10,7 @@ from n2m_drake.n2m.encoders import (
     encoder_config_from_dict,
     encoder_config_to_dict,
     make_encoder,
+    max_pool,
 )
 from n2m_drake.n2m.grouping import group_batch
 
@@ -92,3 +93,51 @@ def test_bad_inputs_fail_clearly():
         enc(points[..., :3], groups)
     with pytest.raises(ValueError, match="unknown encoder"):
         encoder_config("dgcnn")
+
+
+def test_max_pool_has_amax_values_and_gradient_ties_split_evenly():
+    # Ties on purpose: bf16 activations tie in ~1 % of pooled pairs.
+    x = torch.tensor([[[3.0, 3.0], [3.0, 2.0], [3.0, -1.0], [0.0, 2.0]]])  # (1, 4, 2), pool dim 1
+    w = torch.tensor([[2.0, -5.0]])
+    for keepdim in (False, True):
+        ours = x.clone().requires_grad_(True)
+        ref = x.clone().requires_grad_(True)
+        y, y_ref = max_pool(ours, dim=1, keepdim=keepdim), ref.amax(dim=1, keepdim=keepdim)
+        assert torch.equal(y, y_ref)
+        (y * (w if not keepdim else w[:, None])).sum().backward()
+        (y_ref * (w if not keepdim else w[:, None])).sum().backward()
+        torch.testing.assert_close(ours.grad, ref.grad, rtol=0, atol=0)
+        # column 0: three tied maxima share the 2.0; column 1: the single maximum takes -5
+        assert ours.grad[0, :, 0].tolist() == pytest.approx([2 / 3, 2 / 3, 2 / 3, 0.0])
+        assert ours.grad[0, :, 1].tolist() == [-5.0, 0.0, 0.0, 0.0]
+    with torch.no_grad():  # no autograd: plain amax
+        assert torch.equal(max_pool(x, dim=1), x.amax(dim=1))
+
+
+def test_point_bert_training_form_is_the_inference_function():
+    """With autograd on, the tokenizer's second MLP takes the pooled features once per group
+    (a split first layer); it must compute what the one-GEMM inference form computes, and
+    give the gradient of that function."""
+    cfg = encoder_config("point_bert", **SMALL["point_bert"])
+    torch.manual_seed(0)
+    enc = make_encoder(cfg).eval()
+    clouds = _clouds(2, 300)
+    groups = group_batch(clouds, cfg.grouping_levels()).to_torch()
+    points = torch.from_numpy(np.stack(clouds))
+    with torch.no_grad():
+        inference = enc(points, groups)
+    training = enc(points, groups)
+    torch.testing.assert_close(training, inference, rtol=1e-5, atol=1e-5)
+    # The gradient of the split form against autograd through the concatenated form.
+    weight = enc.second_mlp[0].weight
+    (g_split,) = torch.autograd.grad(training.square().sum(), weight)
+    f = torch.randn(2, 3, 4, weight.shape[1] // 2, dtype=torch.float64)
+    pooled = f.amax(dim=2, keepdim=True)
+    enc64 = make_encoder(cfg).double()
+    enc64.load_state_dict(enc.state_dict())
+    split = enc64._second_mlp_split(f, pooled)
+    concatenated = enc64.second_mlp(torch.cat([f, pooled.expand_as(f)], dim=-1))
+    torch.testing.assert_close(split, concatenated, rtol=1e-12, atol=1e-12)
+    h2 = weight.shape[1] // 2  # both halves of the split layer learn
+    assert torch.isfinite(g_split).all()
+    assert g_split[:, :h2].abs().sum() > 0 and g_split[:, h2:].abs().sum() > 0
