@@ -68,7 +68,12 @@ from n2m_drake.control.base import BaseController
 from n2m_drake.control.ik import TCP_FRAME
 from n2m_drake.models import make_parser
 from n2m_drake.perception.camera import CameraIntrinsics
-from n2m_drake.perception.cameras import add_rgbd_sensor, free_body_labels, robot_render_labels
+from n2m_drake.perception.cameras import (
+    add_rgbd_sensor,
+    free_body_labels,
+    free_joint,
+    robot_render_labels,
+)
 from n2m_drake.perception.cloud import DepthView, PointCloudXYZRGB
 from n2m_drake.perception.held import HeldObjects
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
@@ -137,12 +142,9 @@ class Station:
         plant = self.plant
         plant_context = self.plant_context(root_context)
         body = plant.GetBodyByName(body_name)
-        (joint,) = [
-            plant.get_joint(j)
-            for j in plant.GetJointIndices(body.model_instance())
-            if plant.get_joint(j).child_body().index() == body.index()
-            and plant.get_joint(j).num_velocities() == 6
-        ]
+        joint = free_joint(plant, body)
+        if joint is None:
+            raise ValueError(f"set_free_body_pose_in_world: {body_name} is not a free body")
         X_WJp = joint.frame_on_parent().CalcPoseInWorld(plant_context)
         X_BJc = joint.frame_on_child().GetFixedPoseInBodyFrame()
         plant.SetFreeBodyPose(plant_context, body, X_WJp.inverse() @ X_WB @ X_BJc)

@@ -4,7 +4,7 @@ the robot and of the free bodies it could hold."""
 from __future__ import annotations
 
 from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
-from pydrake.multibody.tree import JointIndex
+from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.sensors import RgbdSensor, RgbdSensorDiscrete
 
 
@@ -69,20 +69,29 @@ def robot_render_labels(plant, scene_graph, instances) -> list[int]:
 FreeBodyLabels = tuple[tuple[int, tuple[int, ...]], ...]
 
 
+def free_joint(plant, body):
+    """The joint with 6 degrees of freedom whose child is `body` (world-floating, for which the
+    finalized plant has added one, or hung from a frame such as the pick table's top), or None:
+    what makes a body free to be picked up and carried."""
+    for index in plant.GetJointIndices(body.model_instance()):
+        joint = plant.get_joint(index)
+        if joint.child_body().index() == body.index() and joint.num_velocities() == 6:
+            return joint
+    return None
+
+
 def free_body_labels(plant, scene_graph, robot_instances) -> FreeBodyLabels:
-    """(body index, render labels) of every free body outside `robot_instances`: a body whose
-    joint to its parent has 6 degrees of freedom (world-floating, for which the finalized
-    plant has added a joint, or hung from a frame such as the pick table's top), i.e. what
-    the gripper could pick up and carry."""
+    """(body index, render labels) of every free body (`free_joint`) outside
+    `robot_instances`, i.e. what the gripper could pick up and carry."""
     robot = {int(i) for i in robot_instances}
     free = []
-    for index in range(plant.num_joints()):
-        joint = plant.get_joint(JointIndex(index))
-        body = joint.child_body()
-        if joint.num_velocities() == 6 and int(body.model_instance()) not in robot:
-            labels = _body_labels(plant, scene_graph, body.index())
-            if labels:
-                free.append((int(body.index()), tuple(sorted(labels))))
+    for index in range(plant.num_bodies()):
+        body = plant.get_body(BodyIndex(index))
+        if int(body.model_instance()) in robot or free_joint(plant, body) is None:
+            continue
+        labels = _body_labels(plant, scene_graph, body.index())
+        if labels:
+            free.append((int(body.index()), tuple(sorted(labels))))
     return tuple(sorted(free))
 
 
