@@ -34,7 +34,8 @@ manifest. The paper's point at 0 scenes (no rollouts) has no N2M to judge: the O
 Reachability lines, and the shipped checkpoints' Heuristic and Stay columns, stand for it.
 
 Every variant is trained (``n2m.train``, one subprocess at a time, its log beside it; the flags
-of ``--train_args`` are shared by all, a variant's own flags come last) and then judged where it
+of ``--train_args`` are shared by all, a variant's own flags come last; one view cache,
+``<output_dir>/view_cache``, serves them all) and then judged where it
 counts: `experiments.reposition` with N2M alone from the variant's checkpoint, ``--trials``
 unseen scenes (base seed 1000, the same scenes for every variant). The Oracle and Reachability
 run first on those scenes, as the reference lines. Nothing is redone: a finished training (its
@@ -79,7 +80,9 @@ QUICK_TRAIN_ARGS = ("--epochs", "2", "--batch_size", "4", "--items_per_epoch", "
                     "--max_val_items", "8", "--num_workers", "0", "--max_minutes", "5")  # fmt: skip
 BASELINES = ("oracle", "reachability")
 # n2m.train flags the study sets itself: not accepted in --train_args.
-RESERVED_FLAGS = {"--task", "--data", "--output_dir", "--copy_to", "--resume", "--debug", "--seed"}
+RESERVED_FLAGS = {
+    "--task", "--data", "--output_dir", "--copy_to", "--resume", "--debug", "--seed", "--cache_dir"
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -229,8 +232,10 @@ def train_variant(variant: Variant, args, out_dir: Path) -> dict:
     write_json(stamp, {"train_argv": fresh})
     runs = _run_dirs(train_dir)
     argv = ["--resume", str(runs[-1])] if runs else fresh
+    # One view cache for every variant: they train on the same rollouts (exact, no result
+    # depends on it; entries are keyed by each variant's view settings).
     cmd = [sys.executable, "-m", "n2m_drake.n2m.train", *argv, "--no_progress",
-           "--copy_to", str(checkpoint)]  # fmt: skip
+           "--copy_to", str(checkpoint), "--cache_dir", str(out_dir / "view_cache")]  # fmt: skip
     log = out_dir / "train" / f"{variant.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     print(f"[study] train {variant.name}: {shlex.join(cmd[1:])}", flush=True)

@@ -133,21 +133,25 @@ def train(
     progress: bool = True,
     resume: bool = False,
     stop_after_epochs: int | None = None,
+    cache_dir: Path | None = None,
 ):
     """Train (or resume) the run in `run_dir`; returns the final metrics dict.
 
     `stop_after_epochs` ends this call after that many epochs (the run stays resumable),
-    as a kill between epochs would."""
+    as a kill between epochs would. `cache_dir` holds the rollouts' viewpoint selections and
+    view indices (`data.view_cache`; default ``<output_dir>/viewpoint_cache``, beside the
+    run directories): exact, so it changes no result, only the loader's cost."""
+    cache_dir = run_dir.parent.parent / "viewpoint_cache" if cache_dir is None else cache_dir
     with one_thread_beside_workers(config.num_workers):
-        return _train(config, run_dir, progress, resume, stop_after_epochs)
+        return _train(config, run_dir, progress, resume, stop_after_epochs, Path(cache_dir))
 
 
-def _train(config, run_dir, progress, resume, stop_after_epochs) -> dict[str, Any]:
+def _train(config, run_dir, progress, resume, stop_after_epochs, cache_dir) -> dict[str, Any]:
     from tqdm import tqdm
 
     _check_task(config)
     torch.manual_seed(config.seed)
-    train_ds, val_ds = _datasets(config, run_dir.parent.parent / "viewpoint_cache")
+    train_ds, val_ds = _datasets(config, cache_dir)
     model = build_model(config.model, seed=config.seed)
     levels = model.grouping_levels()
     collate_fn = functools.partial(collate, levels=levels)
@@ -353,7 +357,9 @@ def main(argv: list[str] | None = None) -> Path:
         commands = ["(the command that made this run was not recorded)"] if resume else []
     commands = [*commands, command]
     write_json(commands_file, commands)
-    metrics = train(config, run_dir, progress=not args.no_progress, resume=resume)
+    metrics = train(
+        config, run_dir, progress=not args.no_progress, resume=resume, cache_dir=args.cache_dir
+    )
     if args.copy_to is not None:
         args.copy_to.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.copy_to.with_name(f".{args.copy_to.name}.tmp")

@@ -217,6 +217,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--pretrained", help="encoder weights from n2m.pretrain")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--copy_to", type=Path, help="also copy the best checkpoint here")
+    parser.add_argument(
+        "--cache_dir",
+        type=Path,
+        help="viewpoint and view-index cache, shareable by runs on the same rollouts (exact; "
+        "~20 MB per rollout; default OUTPUT_DIR/viewpoint_cache)",
+    )
     parser.add_argument("--debug", action="store_true", help="tiny run, finishes in seconds")
     parser.add_argument("--no_progress", action="store_true")
     parser.add_argument("--resume", type=Path, help="run directory to continue")

@@ -57,12 +57,20 @@ def test_debug_cli_writes_a_complete_run_dir(tmp_path, rollout_factory):
     assert best.extra["task"] == "pick"
     assert best.extra["val_nll"] == pytest.approx(metrics["best_val_nll"])
     assert config["max_minutes"] == 15.0  # the default budget
+    # The view cache sits beside the run directories: 4 rollouts' selections and view indices.
+    cache = tmp_path / "runs" / "viewpoint_cache"
+    assert len(list(cache.glob("*.npz"))) == len(list(cache.glob("*.indices.npy"))) == 4
     # A resume may give the run a new total budget (one its budget stopped continues).
     assert train_module.main(["--resume", str(run_dir), "--max_minutes", "40", "--no_progress"])
     assert json.loads((run_dir / "config.json").read_text())["max_minutes"] == 40.0
     copy = tmp_path / "shipped" / "pick.pt"
-    # keeps the run's own budget
-    train_module.main(["--resume", str(run_dir), "--no_progress", "--copy_to", str(copy)])
+    # keeps the run's own budget; --cache_dir puts the cache elsewhere (a study shares one)
+    shared = tmp_path / "shared_cache"
+    train_module.main(
+        ["--resume", str(run_dir), "--no_progress", "--copy_to", str(copy),
+         "--cache_dir", str(shared)]
+    )  # fmt: skip
+    assert len(list(shared.glob("*.indices.npy"))) == 4
     assert json.loads((run_dir / "config.json").read_text())["max_minutes"] == 40.0
     # The copy names the command that made the run, and every one that resumed it.
     shipped = json.loads(copy.with_suffix(".metrics.json").read_text())

@@ -243,3 +243,58 @@ def test_first_scenes_takes_each_scenes_share_in_index_order():
         first_scenes(entries, {"collect": {}}, 1, "d")
     with pytest.raises(ValueError, match=r"scene\(s\) \[2\] hold fewer than 2"):
         first_scenes(entries[:-1], manifest, 3, "d")
+
+
+def _items(dataset, indices=(0, 3, 7)):
+    return [dataset[i]["cloud"] for i in indices]
+
+
+def test_cached_view_indices_give_the_samples_rendering_gives(tmp_path, rollout_factory):
+    data, cache = tmp_path / "data", tmp_path / "cache"
+    rollout_factory(data, 2)
+    rendered = N2MDataset(data, split="all", config=CONFIG)  # no cache: every item rendered
+    cached = N2MDataset(data, split="all", config=CONFIG, cache_dir=cache)
+    assert all(v is not None for v in cached._view_indices)
+    assert len(list(cache.glob("*.indices.npy"))) == len(list(cache.glob("*.offsets.npy"))) == 2
+    for a, b in zip(_items(rendered), _items(cached), strict=True):
+        assert torch.equal(a, b)  # bit-identical: the render's exact indices, in its order
+    r, k = 1, 2
+    np.testing.assert_array_equal(rendered.view_cloud(r, k).xyz, cached.view_cloud(r, k).xyz)
+    # Read back from disk by a second dataset, and through a loader worker (pickled without
+    # the memory map).
+    again = N2MDataset(data, split="all", config=CONFIG, cache_dir=cache)
+    for a, b in zip(_items(rendered), _items(again), strict=True):
+        assert torch.equal(a, b)
+    loader = make_dataloader(again, batch_size=2, num_workers=1)
+    assert next(iter(loader))["cloud"].shape == (2, 8192, 6)
+
+
+@pytest.mark.parametrize("damage", ["truncate_indices", "delete_offsets", "selection_only"])
+def test_a_damaged_or_missing_view_index_entry_is_recomputed(tmp_path, rollout_factory, damage):
+    data, cache = tmp_path / "data", tmp_path / "cache"
+    rollout_factory(data, 1)
+    reference = _items(N2MDataset(data, split="all", config=CONFIG))
+    N2MDataset(data, split="all", config=CONFIG, cache_dir=cache)
+    (indices,) = cache.glob("*.indices.npy")
+    (offsets,) = cache.glob("*.offsets.npy")
+    if damage == "truncate_indices":
+        indices.write_bytes(indices.read_bytes()[: indices.stat().st_size // 2])
+    elif damage == "delete_offsets":
+        offsets.unlink()
+    else:  # a selection cached before view indices were: completed from its kept poses
+        indices.unlink()
+        offsets.unlink()
+    recovered = N2MDataset(data, split="all", config=CONFIG, cache_dir=cache)
+    for a, b in zip(reference, _items(recovered), strict=True):
+        assert torch.equal(a, b)
+    assert indices.is_file() and offsets.is_file()
+
+
+def test_simulator_or_pixel_snapped_views_cache_no_indices(tmp_path, rollout_factory):
+    data, cache = tmp_path / "data", tmp_path / "cache"
+    rollout_factory(data, 1)
+    snapped = AugmentConfig(num_viewpoints=24, snap_to_pixel_rays=True)
+    dataset = N2MDataset(data, split="all", config=snapped, cache_dir=cache)
+    assert dataset._view_indices == [None]
+    assert not list(cache.glob("*.indices.npy"))
+    assert dataset[0]["cloud"].shape == (8192, 6)  # rendered, with its pixels

@@ -4,7 +4,9 @@
 design §5), splits them *by rollout* into train / val (a seeded permutation of the rollouts,
 never of views, so no scene is on both sides), and for each rollout selects its viewpoints once
 (`augment.select_viewpoints`: ~1 s per rollout; cached on disk with `cache_dir`). An item is
-one kept viewpoint: it is rendered on demand (a few ms) and turned into a sample by
+one kept viewpoint: the points of S it sees (with `cache_dir`, the selection's own render of it,
+stored once and memory-mapped, `view_cache`; else rendered on demand, ~16 ms) turned into a
+sample by
 `augment.make_sample`, with a generator seeded by (config.seed, rollout index, view, epoch) —
 the same index gives the same sample until `set_epoch` changes the epoch. With
 ``outcome="failure"`` (or ``"any"``) it loads the failed rollouts instead (or as well): their
@@ -31,10 +33,6 @@ A corrupt or truncated rollout file raises `RolloutFormatError` naming it; with
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import hashlib
-import io
-import json
 import os
 import warnings
 from collections.abc import Iterator, Sequence
@@ -61,28 +59,13 @@ from n2m_drake.n2m.data.rollouts import (
     read_manifest,
 )
 from n2m_drake.n2m.data.sim_views import SimulatorViews, ViewJob
-from n2m_drake.runs import write_atomic
+from n2m_drake.n2m.data.view_cache import ViewIndices, cache_key, read_views, write_views
 
 VIEW_STREAM = 21
 SAMPLE_STREAM = 22
 EPOCH_SAMPLER_STREAM = 24
 SPLITS = ("train", "val", "all")
 OUTCOMES = ("success", "failure", "any")
-# Config fields that decide the viewpoint selection (the rest only affect samples).
-_VIEW_FIELDS = (
-    "num_viewpoints",
-    "area_half_size_m",
-    "yaw_half_range_deg",
-    "occupancy_resolution_m",
-    "occupancy_min_height_m",
-    "occupancy_max_height_m",
-    "footprint_inflation_m",
-    "occlusion_tolerance_m",
-    "min_points",
-    "render",
-    "seed",
-)
-_CACHE_VERSION = 1
 
 
 def first_scenes(entries: list[dict], manifest: dict, num_scenes: int, root) -> list[dict]:
@@ -162,6 +145,8 @@ class N2MDataset(Dataset):
         self.rollouts: list[Rollout] = []
         files: list[Path] = []
         self.views: list[ViewSet] = []
+        # Per rollout, its kept views' cached point indices (`view_cache`; None: rendered).
+        self._view_indices: list[ViewIndices | None] = []
         for entry in entries:
             if entry["index"] not in chosen:
                 continue
@@ -175,7 +160,9 @@ class N2MDataset(Dataset):
                 continue
             self.rollouts.append(rollout)
             files.append(self.root / entry["file"])
-            self.views.append(self._viewpoints(rollout, files[-1]))
+            views, indices = self._viewpoints(rollout, files[-1])
+            self.views.append(views)
+            self._view_indices.append(indices)
         self._items = [(r, k) for r, v in enumerate(self.views) for k in range(len(v.poses_WB))]
         self._renderers: dict[int, SceneRenderer] = {}
         self._sim_views: list[SimulatorViews] = []
@@ -227,6 +214,9 @@ class N2MDataset(Dataset):
         if self._sim_views:
             view = self._sim_views[r].view(k)
             sample = make_sample(view, np.arange(len(view)), pose, rollout.X_WB, self.config, rng)
+        elif self._view_indices[r] is not None:
+            indices = self._view_indices[r].view(k)
+            sample = make_sample(rollout.cloud, indices, pose, rollout.X_WB, self.config, rng)
         else:
             rendered = self._renderer(r).render(pose[None])
             sample = make_sample(
@@ -252,6 +242,8 @@ class N2MDataset(Dataset):
         simulator capture with simulator views, else the points of S the z-buffer keeps."""
         if self._sim_views:
             return self._sim_views[r].view(k)
+        if self._view_indices[r] is not None:
+            return self.rollouts[r].cloud.select(self._view_indices[r].view(k))
         rendered = self._renderer(r).render(self.views[r].poses_WB[k][None])
         return self.rollouts[r].cloud.select(rendered.indices[0])
 
@@ -269,11 +261,26 @@ class N2MDataset(Dataset):
             )
         return self._renderers[r]
 
-    def _viewpoints(self, rollout: Rollout, path: Path) -> ViewSet:
-        key = self._cache_key(rollout, path)
-        cached = self._read_cache(key)
-        if cached is not None:
-            return cached
+    def _caches_indices(self) -> bool:
+        """Whether kept views' point indices are cached (`view_cache`): with a cache
+        directory, for views rendered from S whose samples need no pixels."""
+        stitched = self.config.view_source == "stitched" and not self.config.snap_to_pixel_rays
+        return self.cache_dir is not None and stitched
+
+    def _viewpoints(self, rollout: Rollout, path: Path) -> tuple[ViewSet, ViewIndices | None]:
+        """The rollout's viewpoint selection and its cached view indices, from the cache or
+        computed (and cached)."""
+        key = cache_key(self.config, path) if self.cache_dir is not None else None
+        views = read_views(self.cache_dir, key) if key is not None else None
+        keep = self._caches_indices()
+        if views is not None:
+            if not keep:
+                return views, None
+            indices = ViewIndices.read(self.cache_dir, key, len(views.poses_WB))
+            if indices is None:  # a selection cached without them: its kept views rendered
+                rendered = self._renderer_for(rollout).render(views.poses_WB)
+                indices = ViewIndices.write(self.cache_dir, key, rendered.indices)
+            return views, indices
         rng = np.random.default_rng([self.config.seed, rollout.index, VIEW_STREAM])
         if self.config.num_viewpoints == 0:
             try:
@@ -282,41 +289,24 @@ class N2MDataset(Dataset):
                 raise ValueError(f"{path}: {e}") from None
         else:
             candidates = sample_viewpoints(rollout.X_WB, self.config, rng)
-        renderer = SceneRenderer(rollout.cloud.xyz, rollout.camera, self.config.render)
         views = select_viewpoints(
-            renderer,
+            self._renderer_for(rollout),
             rollout.cloud.xyz,
             rollout.p_WTarget,
             candidates,
             self.config,
-            keep_indices=False,
+            keep_indices=keep,
         )
-        self._write_cache(key, views)
-        return views
-
-    def _cache_key(self, rollout: Rollout, path: Path) -> str | None:
-        if self.cache_dir is None:
-            return None
-        config = {f: dataclasses.asdict(self.config)[f] for f in _VIEW_FIELDS}
-        digest = hashlib.sha1(path.read_bytes())
-        digest.update(json.dumps([_CACHE_VERSION, config], sort_keys=True).encode())
-        return f"{path.stem}_{digest.hexdigest()[:16]}.npz"
-
-    def _read_cache(self, key: str | None) -> ViewSet | None:
-        if key is None or not (self.cache_dir / key).is_file():
-            return None
-        try:
-            with np.load(self.cache_dir / key, allow_pickle=False) as data:
-                return ViewSet(data["candidates"], data["status"], data["poses_WB"])
-        except (OSError, ValueError, KeyError, EOFError):
-            return None  # A bad cache entry is recomputed.
-
-    def _write_cache(self, key: str | None, views: ViewSet) -> None:
         if key is None:
-            return
-        buffer = io.BytesIO()
-        np.savez(buffer, candidates=views.candidates, status=views.status, poses_WB=views.poses_WB)
-        write_atomic(self.cache_dir / key, buffer.getvalue())
+            return views, None
+        # The indices first: a selection entry without them is completed on the next load.
+        indices = ViewIndices.write(self.cache_dir, key, views.indices) if keep else None
+        views.indices = views.pixels = None
+        write_views(self.cache_dir, key, views)
+        return views, indices
+
+    def _renderer_for(self, rollout: Rollout) -> SceneRenderer:
+        return SceneRenderer(rollout.cloud.xyz, rollout.camera, self.config.render)
 
 
 class EpochSampler(Sampler):
