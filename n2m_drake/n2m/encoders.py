@@ -140,7 +140,8 @@ class _MaxPool(torch.autograd.Function):
     the maxima, split evenly among tied ones (amax's documented gradient). Measured on the
     tokenizer's (32, 64, 32, 128) bf16 activations, one thread: `max(dim)` (values and
     indices, then a scatter) ~23 + 31 ms forward + backward, autograd's `amax` ~3 + 76 ms,
-    this ~3 + ~15 ms. Ties are not rare in bf16 (~1 % of the pooled (group, channel) pairs)."""
+    this ~3 + ~15 ms. Ties are not rare in bf16 (~1 % of the pooled (group, channel) pairs),
+    and a cloud drawn with repeats ties many copies of one point."""
 
     @staticmethod
     def forward(ctx, x: Tensor, dim: int, keepdim: bool) -> Tensor:
@@ -155,8 +156,11 @@ class _MaxPool(torch.autograd.Function):
         if grad.ndim < x.ndim:
             grad = grad.unsqueeze(ctx.dim)
         hit = x == y
-        ties = hit.sum(dim=ctx.dim, keepdim=True, dtype=grad.dtype)
-        return torch.where(hit, grad / ties, 0), None, None
+        if x.shape[ctx.dim] <= 255:  # counted in bytes: ~100x cheaper than as bf16 (a cast first)
+            ties = hit.view(torch.uint8).sum(dim=ctx.dim, keepdim=True, dtype=torch.uint8)
+        else:
+            ties = hit.sum(dim=ctx.dim, keepdim=True, dtype=torch.int32)
+        return torch.where(hit, grad / ties.to(grad.dtype), 0), None, None
 
 
 def max_pool(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:

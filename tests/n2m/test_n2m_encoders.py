@@ -112,6 +112,10 @@ def test_max_pool_has_amax_values_and_gradient_ties_split_evenly():
         assert ours.grad[0, :, 1].tolist() == [-5.0, 0.0, 0.0, 0.0]
     with torch.no_grad():  # no autograd: plain amax
         assert torch.equal(max_pool(x, dim=1), x.amax(dim=1))
+    # More than 255 tied copies (a small cloud drawn with repeats): counted without overflow.
+    many = torch.zeros(1, 300, 2, requires_grad=True)
+    max_pool(many, dim=1).sum().backward()
+    torch.testing.assert_close(many.grad, torch.full((1, 300, 2), 1 / 300))
 
 
 def test_point_bert_training_form_is_the_inference_function():
