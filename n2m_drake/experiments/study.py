@@ -35,7 +35,8 @@ Reachability lines, and the shipped checkpoints' Heuristic and Stay columns, sta
 
 Every variant is trained (``n2m.train``, one subprocess at a time, its log beside it; the flags
 of ``--train_args`` are shared by all, a variant's own flags come last; one view cache,
-``<output_dir>/view_cache``, serves them all) and then judged where it
+``<output_dir>/viewpoint_cache``, where variants of one seed and view settings share entries)
+and then judged where it
 counts: `experiments.reposition` with N2M alone from the variant's checkpoint, ``--trials``
 unseen scenes (base seed 1000, the same scenes for every variant). The Oracle and Reachability
 run first on those scenes, as the reference lines. Nothing is redone: a finished training (its
@@ -232,10 +233,11 @@ def train_variant(variant: Variant, args, out_dir: Path) -> dict:
     write_json(stamp, {"train_argv": fresh})
     runs = _run_dirs(train_dir)
     argv = ["--resume", str(runs[-1])] if runs else fresh
-    # One view cache for every variant: they train on the same rollouts (exact, no result
-    # depends on it; entries are keyed by each variant's view settings).
+    # One view cache for the study: its variants train on the same rollouts, and those with
+    # the same seed and view settings share entries (exact: no result depends on it).
+    cache = out_dir / "viewpoint_cache"
     cmd = [sys.executable, "-m", "n2m_drake.n2m.train", *argv, "--no_progress",
-           "--copy_to", str(checkpoint), "--cache_dir", str(out_dir / "view_cache")]  # fmt: skip
+           "--copy_to", str(checkpoint), "--cache_dir", str(cache)]  # fmt: skip
     log = out_dir / "train" / f"{variant.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     print(f"[study] train {variant.name}: {shlex.join(cmd[1:])}", flush=True)

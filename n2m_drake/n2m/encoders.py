@@ -141,7 +141,8 @@ class _MaxPool(torch.autograd.Function):
     tokenizer's (32, 64, 32, 128) bf16 activations, one thread: `max(dim)` (values and
     indices, then a scatter) ~23 + 31 ms forward + backward, autograd's `amax` ~3 + 76 ms,
     this ~3 + ~15 ms. Ties are not rare in bf16 (~1 % of the pooled (group, channel) pairs),
-    and a cloud drawn with repeats ties many copies of one point."""
+    and a cloud drawn with repeats ties many copies of one point. (A NaN column gets a zero
+    gradient, where amax's is NaN: its loss is NaN anyway, and `fit` skips such a step.)"""
 
     @staticmethod
     def forward(ctx, x: Tensor, dim: int, keepdim: bool) -> Tensor:
@@ -264,7 +265,7 @@ class PointBertEncoder(PointEncoder):
         local = (nbrs[..., :3] - centers.unsqueeze(2)) / self.config.local_scale_m
         f = self.first_mlp(torch.cat([local, nbrs[..., 3:] - 0.5], dim=-1))
         g = max_pool(f, dim=2, keepdim=True)  # (B, G, 1, h2)
-        if torch.is_grad_enabled():
+        if torch.is_grad_enabled() and f.requires_grad:
             h = self._second_mlp_split(f, g)
         else:
             h = self.second_mlp(torch.cat([f, g.expand_as(f)], dim=-1))

@@ -220,8 +220,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--cache_dir",
         type=Path,
-        help="viewpoint and view-index cache, shareable by runs on the same rollouts (exact; "
-        "~20 MB per rollout; default OUTPUT_DIR/viewpoint_cache)",
+        help="viewpoint and view-index cache (exact; ~20 MB per rollout and set of view "
+        "settings and --seed, shared by runs that agree on them; default "
+        "OUTPUT_DIR/viewpoint_cache)",
     )
     parser.add_argument("--debug", action="store_true", help="tiny run, finishes in seconds")
     parser.add_argument("--no_progress", action="store_true")

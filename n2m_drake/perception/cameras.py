@@ -4,7 +4,8 @@ the robot and of the free bodies it could hold."""
 from __future__ import annotations
 
 from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
-from pydrake.multibody.tree import BodyIndex
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import BodyIndex, Joint, RigidBody
 from pydrake.systems.sensors import RgbdSensor, RgbdSensorDiscrete
 
 
@@ -69,7 +70,7 @@ def robot_render_labels(plant, scene_graph, instances) -> list[int]:
 FreeBodyLabels = tuple[tuple[int, tuple[int, ...]], ...]
 
 
-def free_joint(plant, body):
+def free_joint(plant: MultibodyPlant, body: RigidBody) -> Joint | None:
     """The joint with 6 degrees of freedom whose child is `body` (world-floating, for which the
     finalized plant has added one, or hung from a frame such as the pick table's top), or None:
     what makes a body free to be picked up and carried."""

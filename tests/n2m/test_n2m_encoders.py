@@ -9,6 +9,7 @@ from n2m_drake.n2m.encoders import (
     encoder_config,
     encoder_config_from_dict,
     encoder_config_to_dict,
+    gather_points,
     make_encoder,
     max_pool,
 )
@@ -120,8 +121,8 @@ def test_max_pool_has_amax_values_and_gradient_ties_split_evenly():
 
 def test_point_bert_training_form_is_the_inference_function():
     """With autograd on, the tokenizer's second MLP takes the pooled features once per group
-    (a split first layer); it must compute what the one-GEMM inference form computes, and
-    give the gradient of that function."""
+    (a split first layer); it must compute the one-GEMM inference form's function and give
+    that function's gradient."""
     cfg = encoder_config("point_bert", **SMALL["point_bert"])
     torch.manual_seed(0)
     enc = make_encoder(cfg).eval()
@@ -130,18 +131,40 @@ def test_point_bert_training_form_is_the_inference_function():
     points = torch.from_numpy(np.stack(clouds))
     with torch.no_grad():
         inference = enc(points, groups)
-    training = enc(points, groups)
-    torch.testing.assert_close(training, inference, rtol=1e-5, atol=1e-5)
-    # The gradient of the split form against autograd through the concatenated form.
-    weight = enc.second_mlp[0].weight
-    (g_split,) = torch.autograd.grad(training.square().sum(), weight)
-    f = torch.randn(2, 3, 4, weight.shape[1] // 2, dtype=torch.float64)
-    pooled = f.amax(dim=2, keepdim=True)
+    torch.testing.assert_close(enc(points, groups), inference, rtol=1e-5, atol=1e-5)
+    # In float64 the two forms agree to rounding, values and gradients (f, W, b).
     enc64 = make_encoder(cfg).double()
     enc64.load_state_dict(enc.state_dict())
-    split = enc64._second_mlp_split(f, pooled)
-    concatenated = enc64.second_mlp(torch.cat([f, pooled.expand_as(f)], dim=-1))
+    first = enc64.second_mlp[0]
+    f = torch.randn(2, 3, 4, first.weight.shape[1] // 2, dtype=torch.float64, requires_grad=True)
+    wrt = (f, first.weight, first.bias)
+
+    def grads(out):
+        return torch.autograd.grad(out.square().sum(), wrt, retain_graph=True)
+
+    g = f.amax(dim=2, keepdim=True)
+    split = enc64._second_mlp_split(f, g)
+    concatenated = enc64.second_mlp(torch.cat([f, g.expand_as(f)], dim=-1))
     torch.testing.assert_close(split, concatenated, rtol=1e-12, atol=1e-12)
-    h2 = weight.shape[1] // 2  # both halves of the split layer learn
-    assert torch.isfinite(g_split).all()
-    assert g_split[:, :h2].abs().sum() > 0 and g_split[:, h2:].abs().sum() > 0
+    for a, b in zip(grads(split), grads(concatenated), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_point_bert_inference_is_the_one_gemm_form_bit_for_bit():
+    """Shipped checkpoints' poses depend on it: under inference mode and bf16 autocast the
+    tokenizer is exactly second_mlp(cat([f, pooled f])) then amax, as it was trained and shipped."""
+    cfg = encoder_config("point_bert", **SMALL["point_bert"])
+    torch.manual_seed(1)
+    enc = make_encoder(cfg).eval()
+    clouds = _clouds(2, 300)
+    groups = group_batch(clouds, cfg.grouping_levels()).to_torch()
+    points = torch.from_numpy(np.stack(clouds))
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        tokens, _ = enc.tokenize(points, groups)
+        centers = gather_points(points[..., :3], groups.centers[0])
+        nbrs = gather_points(points, groups.neighbors[0])
+        local = (nbrs[..., :3] - centers.unsqueeze(2)) / cfg.local_scale_m
+        f = enc.first_mlp(torch.cat([local, nbrs[..., 3:] - 0.5], dim=-1))
+        g = f.amax(dim=2, keepdim=True).expand_as(f)
+        expected = enc.second_mlp(torch.cat([f, g], dim=-1)).amax(dim=2)
+    assert tokens.dtype == torch.bfloat16 and torch.equal(tokens, expected)

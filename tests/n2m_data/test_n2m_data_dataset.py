@@ -1,6 +1,7 @@
 """Rollout files, the manifest, and the training Dataset (split, determinism, bad files)."""
 
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from n2m_drake.n2m.data.rollouts import (
     load_rollouts,
     read_manifest,
 )
+from n2m_drake.n2m.data.view_cache import ViewIndices
 
 CONFIG = AugmentConfig(num_viewpoints=24)
 
@@ -260,13 +262,16 @@ def test_cached_view_indices_give_the_samples_rendering_gives(tmp_path, rollout_
         assert torch.equal(a, b)  # bit-identical: the render's exact indices, in its order
     r, k = 1, 2
     np.testing.assert_array_equal(rendered.view_cloud(r, k).xyz, cached.view_cloud(r, k).xyz)
-    # Read back from disk by a second dataset, and through a loader worker (pickled without
-    # the memory map).
+    # Read back from disk by a second dataset; pickled (as a spawned worker gets it) without
+    # the memory map, which the copy reopens; through a loader worker.
     again = N2MDataset(data, split="all", config=CONFIG, cache_dir=cache)
-    for a, b in zip(_items(rendered), _items(again), strict=True):
-        assert torch.equal(a, b)
+    copied = pickle.loads(pickle.dumps(again))
+    assert all(v._indices is None for v in copied._view_indices)
+    for a, b, c in zip(_items(rendered), _items(again), _items(copied), strict=True):
+        assert torch.equal(a, b) and torch.equal(a, c)
     loader = make_dataloader(again, batch_size=2, num_workers=1)
-    assert next(iter(loader))["cloud"].shape == (2, 8192, 6)
+    batch = next(iter(loader))["cloud"]
+    assert batch.shape == (2, 8192, 6) and torch.isfinite(batch).all()
 
 
 @pytest.mark.parametrize("damage", ["truncate_indices", "delete_offsets", "selection_only"])
@@ -287,10 +292,27 @@ def test_a_damaged_or_missing_view_index_entry_is_recomputed(tmp_path, rollout_f
     recovered = N2MDataset(data, split="all", config=CONFIG, cache_dir=cache)
     for a, b in zip(reference, _items(recovered), strict=True):
         assert torch.equal(a, b)
-    assert indices.is_file() and offsets.is_file()
+    key = indices.name.split("_render")[0]
+    assert ViewIndices.read(cache, key, len(recovered.views[0].poses_WB)) is not None
 
 
-def test_simulator_or_pixel_snapped_views_cache_no_indices(tmp_path, rollout_factory):
+def test_an_unwritable_view_cache_warns_and_renders(tmp_path, rollout_factory, monkeypatch):
+    data, cache = tmp_path / "data", tmp_path / "cache"
+    rollout_factory(data, 1)
+    reference = _items(N2MDataset(data, split="all", config=CONFIG))
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("n2m_drake.n2m.data.view_cache.write_atomic", full_disk)
+    with pytest.warns(UserWarning, match="cannot cache"):
+        dataset = N2MDataset(data, split="all", config=CONFIG, cache_dir=cache)
+    assert dataset._view_indices == [None]
+    for a, b in zip(reference, _items(dataset), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_pixel_snapped_views_cache_no_indices(tmp_path, rollout_factory):
     data, cache = tmp_path / "data", tmp_path / "cache"
     rollout_factory(data, 1)
     snapped = AugmentConfig(num_viewpoints=24, snap_to_pixel_rays=True)

@@ -8,7 +8,10 @@
 - `augment`: `AugmentConfig`, viewpoint sampling and rejection (collision, out of view,
   occluded), samples (random planar transform, 8192 points, noise); `n2m.bench.bench_augment()`
   times it.
-- `dataset`: `N2MDataset` (split by rollout, on-disk viewpoint cache) and `make_dataloader`.
+- `dataset`: `N2MDataset` (split by rollout) and `make_dataloader`.
+- `view_cache`: the on-disk cache of each rollout's viewpoint selection and of the points each
+  kept viewpoint sees (the training views, memory-mapped: no render per item).
+- `sim_views`: the simulator's own head camera at the augmented viewpoints (the upper bound).
 - `fidelity`: rendered views against the real `RgbdSensor` (``python -m …fidelity``).
 - `visualize`: ``python -m n2m_drake.n2m.data.visualize`` — a PNG of S, the label, the
   candidate viewpoints and a few augmented samples.

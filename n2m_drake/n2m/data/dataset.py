@@ -5,8 +5,8 @@ design §5), splits them *by rollout* into train / val (a seeded permutation of 
 never of views, so no scene is on both sides), and for each rollout selects its viewpoints once
 (`augment.select_viewpoints`: ~1 s per rollout; cached on disk with `cache_dir`). An item is
 one kept viewpoint: the points of S it sees (with `cache_dir`, the selection's own render of it,
-stored once and memory-mapped, `view_cache`; else rendered on demand, ~16 ms) turned into a
-sample by
+stored once and memory-mapped, `view_cache`; else rendered on demand, ~16 ms), turned into
+a sample by
 `augment.make_sample`, with a generator seeded by (config.seed, rollout index, view, epoch) —
 the same index gives the same sample until `set_epoch` changes the epoch. With
 ``outcome="failure"`` (or ``"any"``) it loads the failed rollouts instead (or as well): their
@@ -279,7 +279,7 @@ class N2MDataset(Dataset):
             indices = ViewIndices.read(self.cache_dir, key, len(views.poses_WB))
             if indices is None:  # a selection cached without them: its kept views rendered
                 rendered = self._renderer_for(rollout).render(views.poses_WB)
-                indices = ViewIndices.write(self.cache_dir, key, rendered.indices)
+                indices = self._write_indices(key, rendered.indices)
             return views, indices
         rng = np.random.default_rng([self.config.seed, rollout.index, VIEW_STREAM])
         if self.config.num_viewpoints == 0:
@@ -300,10 +300,26 @@ class N2MDataset(Dataset):
         if key is None:
             return views, None
         # The indices first: a selection entry without them is completed on the next load.
-        indices = ViewIndices.write(self.cache_dir, key, views.indices) if keep else None
+        indices = self._write_indices(key, views.indices) if keep else None
         views.indices = views.pixels = None
-        write_views(self.cache_dir, key, views)
+        try:
+            write_views(self.cache_dir, key, views)
+        except OSError as e:
+            warnings.warn(f"N2MDataset: cannot cache {key} in {self.cache_dir} ({e})", stacklevel=2)
         return views, indices
+
+    def _write_indices(self, key: str, views: list[np.ndarray]) -> ViewIndices | None:
+        """Caches the kept views' indices; None (items are then rendered) where the cache
+        cannot be written: it only saves time."""
+        try:
+            return ViewIndices.write(self.cache_dir, key, views)
+        except OSError as e:
+            warnings.warn(
+                f"N2MDataset: cannot cache the view indices of {key} in {self.cache_dir} ({e}); "
+                "its items are rendered",
+                stacklevel=2,
+            )
+            return None
 
     def _renderer_for(self, rollout: Rollout) -> SceneRenderer:
         return SceneRenderer(rollout.cloud.xyz, rollout.camera, self.config.render)

@@ -35,6 +35,9 @@ import numpy as np
 
 from n2m_drake.perception.camera import CameraIntrinsics
 
+# Bumped whenever the same S, camera, settings and pose render other points: cached renders
+# (`data.view_cache`, the training views) are keyed by it.
+RENDER_VERSION = 1
 _EMPTY_KEY = np.iinfo(np.int64).max
 _INDEX_MASK = np.int64(0xFFFFFFFF)
 

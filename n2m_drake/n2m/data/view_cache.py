@@ -12,12 +12,17 @@ selection's own renders of its kept viewpoints are stored once, ``<stem>_<digest
 ``<stem>_<digest>.offsets.npy`` (int64, view k is ``indices[offsets[k]:offsets[k + 1]]``), and
 read back memory-mapped (~0.05 ms a view). They are the render's exact output (the order
 too), so the samples are bit-identical to rendering. Size: ~20 MB per rollout of 500k points
-(~130 kept views of ~43k points), ~2 GB for 100 rollouts.
+(~130 kept views of ~43k points), ~2 GB for 100 rollouts, per set of view settings: the
+settings include the augmentation seed (`n2m.train --seed`), so runs share entries only when
+their seed and view settings agree.
 
 The digest covers the rollout file's bytes and the settings that decide the selection
-(`VIEW_FIELDS`, render settings included), so another S or other settings never read a stale
-entry; a missing, truncated or inconsistent entry is recomputed, never trusted. Every file is
-written atomically; the offsets last, so an interrupted write leaves no entry that reads.
+(`VIEW_FIELDS`, render settings included), and the index files' names add the renderer's
+version (`render.RENDER_VERSION`), so another S, other settings or a changed renderer never
+read a stale entry; a missing, truncated or inconsistent entry is recomputed, never trusted.
+Every file is written atomically, the offsets last, so an interrupted write leaves no entry
+that reads. The cache only saves time: where it cannot be written (a full disk, a read-only
+directory) `N2MDataset` warns and renders instead.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from n2m_drake.n2m.data.augment import AugmentConfig, ViewSet
+from n2m_drake.n2m.data.render import RENDER_VERSION
 from n2m_drake.runs import write_atomic
 
 # Config fields that decide the viewpoint selection (the rest only affect samples).
@@ -71,6 +77,7 @@ def read_views(cache_dir: Path, key: str) -> ViewSet | None:
 
 
 def write_views(cache_dir: Path, key: str, views: ViewSet) -> None:
+    """Stores the selection (candidates, their status, the kept poses; not the indices)."""
     buffer = io.BytesIO()
     np.savez(buffer, candidates=views.candidates, status=views.status, poses_WB=views.poses_WB)
     write_atomic(cache_dir / f"{key}.npz", buffer.getvalue())
@@ -89,8 +96,9 @@ class ViewIndices:
     """
 
     def __init__(self, cache_dir: Path, key: str) -> None:
-        self.indices_path = cache_dir / f"{key}.indices.npy"
-        self.offsets_path = cache_dir / f"{key}.offsets.npy"
+        stem = f"{key}_render{RENDER_VERSION}"
+        self.indices_path = cache_dir / f"{stem}.indices.npy"
+        self.offsets_path = cache_dir / f"{stem}.offsets.npy"
         self._indices: np.ndarray | None = None
         self._offsets: np.ndarray | None = None
 
@@ -120,16 +128,15 @@ class ViewIndices:
         offsets, indices = entry._offsets, entry._indices
         consistent = (
             offsets.ndim == 1
+            and offsets.dtype == np.int64
             and len(offsets) == num_views + 1
             and offsets[0] == 0
             and np.all(np.diff(offsets) >= 0)
-            and offsets[-1] == len(indices)
+            and indices.ndim == 1
             and indices.dtype == np.int32
+            and offsets[-1] == len(indices)
         )
-        if not consistent:
-            return None
-        entry._indices = entry._offsets = None  # reopened lazily where it is used
-        return entry
+        return entry if consistent else None  # the checked map stays open (not pickled)
 
     def _open(self) -> None:
         if self._indices is None:
