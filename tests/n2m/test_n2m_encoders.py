@@ -119,16 +119,21 @@ def test_max_pool_has_amax_values_and_gradient_ties_split_evenly():
     torch.testing.assert_close(many.grad, torch.full((1, 300, 2), 1 / 300))
 
 
+def _small_point_bert(seed: int):
+    """A small Point-BERT encoder (eval mode, seeded weights), 2 clouds and their groups."""
+    cfg = encoder_config("point_bert", **SMALL["point_bert"])
+    torch.manual_seed(seed)
+    enc = make_encoder(cfg).eval()
+    clouds = _clouds(2, 300)
+    groups = group_batch(clouds, cfg.grouping_levels()).to_torch()
+    return cfg, enc, torch.from_numpy(np.stack(clouds)), groups
+
+
 def test_point_bert_training_form_is_the_inference_function():
     """With autograd on, the tokenizer's second MLP takes the pooled features once per group
     (a split first layer); it must compute the one-GEMM inference form's function and give
     that function's gradient."""
-    cfg = encoder_config("point_bert", **SMALL["point_bert"])
-    torch.manual_seed(0)
-    enc = make_encoder(cfg).eval()
-    clouds = _clouds(2, 300)
-    groups = group_batch(clouds, cfg.grouping_levels()).to_torch()
-    points = torch.from_numpy(np.stack(clouds))
+    cfg, enc, points, groups = _small_point_bert(seed=0)
     with torch.no_grad():
         inference = enc(points, groups)
     torch.testing.assert_close(enc(points, groups), inference, rtol=1e-5, atol=1e-5)
@@ -153,12 +158,7 @@ def test_point_bert_training_form_is_the_inference_function():
 def test_point_bert_inference_is_the_one_gemm_form_bit_for_bit():
     """Shipped checkpoints' poses depend on it: under inference mode and bf16 autocast the
     tokenizer is exactly second_mlp(cat([f, pooled f])) then amax, as it was trained and shipped."""
-    cfg = encoder_config("point_bert", **SMALL["point_bert"])
-    torch.manual_seed(1)
-    enc = make_encoder(cfg).eval()
-    clouds = _clouds(2, 300)
-    groups = group_batch(clouds, cfg.grouping_levels()).to_torch()
-    points = torch.from_numpy(np.stack(clouds))
+    cfg, enc, points, groups = _small_point_bert(seed=1)
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
         tokens, _ = enc.tokenize(points, groups)
         centers = gather_points(points[..., :3], groups.centers[0])
