@@ -31,8 +31,9 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 class SignalStop:
     """Turns SIGTERM and SIGINT into :class:`StopSignalError`: raised at once while ``armed``
-    (the parent is waiting on workers, or runs a task itself), else at the next ``check``,
-    so recording a result is never cut in half."""
+    (the parent runs a task itself), else at the next ``check`` (the parent waiting on its
+    workers checks every `WAIT_POLL_S`), so recording a result is never cut in half and no
+    library lock is left held."""
 
     def __init__(self):
         self.signum: int | None = None
@@ -93,6 +94,26 @@ def _init_worker(initializer: Callable[[], None] | None) -> None:
 
 #: How long terminated workers get to exit before they are killed (SIGKILL).
 TERMINATE_GRACE_S = 5.0
+#: How often the parent, waiting on its workers, looks for a stop signal.
+WAIT_POLL_S = 0.2
+
+
+def _wait_first(pending, stop: SignalStop) -> set[concurrent.futures.Future]:
+    """The futures done once at least one is, or StopSignalError once a signal came.
+
+    Polls instead of letting the handler raise inside `concurrent.futures.wait`, which has no
+    ``finally``: raised while it takes the futures' locks one by one, the exception leaves
+    those taken held, the pool's manager thread then blocks setting a result, and the
+    shutdown waits for that thread forever. (A SIGTERM once hung a collection's parent under
+    load in `tests/test_cli_signals.py`; this is the one place the handler raised into
+    library locking code.)"""
+    while True:
+        stop.check()
+        done, _ = concurrent.futures.wait(
+            pending, timeout=WAIT_POLL_S, return_when=concurrent.futures.FIRST_COMPLETED
+        )
+        if done:
+            return done
 
 
 def terminate_pool(
@@ -164,10 +185,7 @@ def run_pool(
                         pending[pool.submit(fn, task)] = task
                 if not pending:
                     break
-                with stop.armed_section():
-                    done, _ = concurrent.futures.wait(
-                        pending, return_when=concurrent.futures.FIRST_COMPLETED
-                    )
+                done = _wait_first(pending, stop)
                 # Successes first: a failed future raises, and results beside it are kept.
                 for future in sorted(done, key=lambda f: f.exception() is not None):
                     on_result(pending.pop(future), future.result())
