@@ -35,12 +35,8 @@ from torch.utils.data import ConcatDataset
 from n2m_drake.cli import check_output_dir, nonneg_int, positive_int, run_main
 from n2m_drake.n2m.batches import collate
 from n2m_drake.n2m.data.augment import AugmentConfig
-from n2m_drake.n2m.data.dataset import (
-    OUTCOMES,
-    N2MDataset,
-    make_dataloader,
-    one_thread_beside_workers,
-)
+from n2m_drake.n2m.data.dataset import OUTCOMES, N2MDataset
+from n2m_drake.n2m.data.loader import make_dataloader, one_thread_beside_workers
 from n2m_drake.n2m.data.rollouts import read_manifest
 from n2m_drake.n2m.encoders import (
     PointBertConfig,

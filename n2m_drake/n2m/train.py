@@ -55,12 +55,8 @@ from n2m_drake.cli import (
 )
 from n2m_drake.cpu import cpu_info
 from n2m_drake.n2m.batches import collate, owned, to_batch, validate, validation_items
-from n2m_drake.n2m.data.dataset import (
-    EpochSampler,
-    N2MDataset,
-    make_dataloader,
-    one_thread_beside_workers,
-)
+from n2m_drake.n2m.data.dataset import N2MDataset
+from n2m_drake.n2m.data.loader import EpochSampler, make_dataloader, one_thread_beside_workers
 from n2m_drake.n2m.data.rollouts import read_manifest
 from n2m_drake.n2m.fitting import fit, make_optimizer
 from n2m_drake.n2m.model import (

@@ -8,12 +8,8 @@ import pytest
 import torch
 
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose
-from n2m_drake.n2m.data.dataset import (
-    N2MDataset,
-    first_scenes,
-    make_dataloader,
-    split_rollouts,
-)
+from n2m_drake.n2m.data.dataset import N2MDataset, first_scenes, split_rollouts
+from n2m_drake.n2m.data.loader import EpochSampler, make_dataloader, one_thread_beside_workers
 from n2m_drake.n2m.data.rollouts import (
     RolloutFormatError,
     load_rollout,
@@ -161,7 +157,6 @@ def test_dataloader_workers_follow_the_epoch(tmp_path, rollout_factory):
 
 
 def test_one_thread_beside_workers_restores_the_thread_count():
-    from n2m_drake.n2m.data.dataset import one_thread_beside_workers
 
     before = torch.get_num_threads()
     try:
@@ -179,7 +174,6 @@ def test_one_thread_beside_workers_restores_the_thread_count():
 
 
 def test_epoch_sampler_carries_the_epoch_and_is_seeded():
-    from n2m_drake.n2m.data.dataset import EpochSampler
 
     sampler = EpochSampler(100, 30, seed=4)
     sampler.set_epoch(2)
@@ -193,7 +187,6 @@ def test_epoch_sampler_carries_the_epoch_and_is_seeded():
 
 
 def test_grouped_sampler_yields_each_rollouts_views_in_pairs():
-    from n2m_drake.n2m.data.dataset import EpochSampler
 
     groups = [0] * 5 + [1] * 4 + [2] * 7  # odd counts: one view of 0 and of 2 left out
     sampler = EpochSampler(len(groups), None, seed=1, groups=groups, group_size=2)

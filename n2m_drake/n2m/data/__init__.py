@@ -8,7 +8,8 @@
 - `augment`: `AugmentConfig`, viewpoint sampling and rejection (collision, out of view,
   occluded), samples (random planar transform, 8192 points, noise); `n2m.bench.bench_augment()`
   times it.
-- `dataset`: `N2MDataset` (split by rollout) and `make_dataloader`.
+- `dataset`: `N2MDataset` (split by rollout, samples on demand).
+- `loader`: `EpochSampler` and `make_dataloader` (persistent workers).
 - `view_cache`: the on-disk cache of each rollout's viewpoint selection and of the points each
   kept viewpoint sees (the training views, memory-mapped: no render per item).
 - `sim_views`: the simulator's own head camera at the augmented viewpoints (the upper bound).
