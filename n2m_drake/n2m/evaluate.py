@@ -25,6 +25,8 @@ Reported:
   scene is captured 0.3 m to either side of the first navigation pose (the capture-pose leak
   check: a model that reads where the cloud was taken from moves with it; sides the robot
   cannot stand at or does not see the target from are left out);
+  ``capture_shift_prediction_m_median_ci95``: a seeded bootstrap 95 % interval of that median
+  (``capture_shift_prediction_m``: every pair's move);
   ``capture_shift_along_offset_m_mean``: the signed part of those moves along the capture
   offset (a model that follows the capture gives up to +0.3 m, none ≈ 0), and
   ``capture_shift_in_sigmas_median``: each move in units of the first prediction's position
@@ -144,6 +146,17 @@ def _move_in_spread(move_W: np.ndarray, covariance_W: np.ndarray) -> tuple[float
     _, V = np.linalg.eigh(covariance_W)  # ascending: column 0 is the narrow axis
     mahalanobis = float(np.sqrt(move_W @ np.linalg.solve(covariance_W, move_W)))
     return mahalanobis, float(abs(move_W @ V[:, 0]))
+
+
+def median_ci95(values, resamples: int = 2000, seed: int = 0) -> list[float] | None:
+    """A seeded percentile-bootstrap 95 % interval of the median of `values` (None when
+    empty): with ~30 capture-shift pairs a median of 0.033 m may or may not be under 0.03."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) == 0:
+        return None
+    rng = np.random.default_rng(seed)
+    medians = np.median(rng.choice(values, (resamples, len(values)), replace=True), axis=1)
+    return [float(v) for v in np.percentile(medians, [2.5, 97.5])]
 
 
 def _gap(a_W: np.ndarray, b_W: np.ndarray) -> tuple[float, float]:
@@ -294,7 +307,9 @@ def evaluate(
         "render_gap_deg_median": med("render_gap_deg"),
         "capture_shift_m": SHIFT_M,
         "capture_shift_prediction_m_median": float(np.median(shifts)) if shifts else None,
+        "capture_shift_prediction_m_median_ci95": median_ci95(shifts),
         "capture_shift_pairs": len(shifts),
+        "capture_shift_prediction_m": [float(v) for v in shifts],
         "capture_shift_along_offset_m_mean": float(np.mean(follows)) if follows else None,
         "capture_shift_in_sigmas_median": (
             float(np.median(np.divide(shifts, sigmas))) if shifts else None

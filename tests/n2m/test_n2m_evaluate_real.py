@@ -167,6 +167,9 @@ def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_ro
     summary = evaluate_module.evaluate(path, pick_rollouts, "all", views=1)["summary"]
     assert summary["capture_shift_pairs"] >= 1
     assert summary["capture_shift_prediction_m_median"] == pytest.approx(0.3, abs=0.02)
+    lo, hi = summary["capture_shift_prediction_m_median_ci95"]
+    assert lo <= summary["capture_shift_prediction_m_median"] <= hi
+    assert len(summary["capture_shift_prediction_m"]) == summary["capture_shift_pairs"]
     # It moves *with* the capture (the signed part along the offset is the whole move), and by
     # 0.3 / 0.05 = 6 of its own σ (its mixture: σ 5 cm).
     assert summary["capture_shift_along_offset_m_mean"] == pytest.approx(0.3, abs=0.02)
@@ -197,3 +200,14 @@ def test_moves_are_measured_against_the_modes_world_frame_shape():
     across = evaluate_module._move_in_spread(np.array([0.02, 0.0]), covariance_W)
     assert along == pytest.approx((1.0, 0.0), abs=1e-9)
     assert across == pytest.approx((1.0, 0.02), abs=1e-9)
+
+
+def test_median_ci95_brackets_the_median_and_is_seeded():
+    median_ci95 = evaluate_module.median_ci95
+    rng = np.random.default_rng(3)
+    values = rng.exponential(0.03, 29)
+    lo, hi = median_ci95(values)
+    assert lo < float(np.median(values)) < hi and hi - lo < 0.05
+    assert median_ci95(values) == [lo, hi]  # the same seed, the same interval
+    assert median_ci95([]) is None
+    assert median_ci95([0.02] * 5) == [0.02, 0.02]
