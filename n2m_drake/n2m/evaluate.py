@@ -26,7 +26,8 @@ Reported:
   check: a model that reads where the cloud was taken from moves with it; sides the robot
   cannot stand at or does not see the target from are left out);
   ``capture_shift_prediction_m_median_ci95``: a seeded bootstrap 95 % interval of that median
-  (``capture_shift_prediction_m``: every pair's move);
+  (``capture_shift_prediction_m``, ``_along_offset_m``, ``_sigma_m``: every pair's move, its
+  signed part along the offset and the first prediction's σ, in the same order);
   ``capture_shift_along_offset_m_mean``: the signed part of those moves along the capture
   offset (a model that follows the capture gives up to +0.3 m, none ≈ 0), and
   ``capture_shift_in_sigmas_median``: each move in units of the first prediction's position
@@ -310,6 +311,8 @@ def evaluate(
         "capture_shift_prediction_m_median_ci95": median_ci95(shifts),
         "capture_shift_pairs": len(shifts),
         "capture_shift_prediction_m": [float(v) for v in shifts],
+        "capture_shift_along_offset_m": [float(v) for v in follows],
+        "capture_shift_sigma_m": [float(v) for v in sigmas],
         "capture_shift_along_offset_m_mean": float(np.mean(follows)) if follows else None,
         "capture_shift_in_sigmas_median": (
             float(np.median(np.divide(shifts, sigmas))) if shifts else None

@@ -170,6 +170,10 @@ def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_ro
     lo, hi = summary["capture_shift_prediction_m_median_ci95"]
     assert lo <= summary["capture_shift_prediction_m_median"] <= hi
     assert len(summary["capture_shift_prediction_m"]) == summary["capture_shift_pairs"]
+    assert np.mean(summary["capture_shift_along_offset_m"]) == pytest.approx(
+        summary["capture_shift_along_offset_m_mean"]
+    )
+    assert len(summary["capture_shift_sigma_m"]) == summary["capture_shift_pairs"]
     # It moves *with* the capture (the signed part along the offset is the whole move), and by
     # 0.3 / 0.05 = 6 of its own σ (its mixture: σ 5 cm).
     assert summary["capture_shift_along_offset_m_mean"] == pytest.approx(0.3, abs=0.02)
