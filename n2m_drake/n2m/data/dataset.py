@@ -210,19 +210,16 @@ class N2MDataset(Dataset):
         if self._sim_views:
             view = self._sim_views[r].view(k)
             sample = make_sample(view, np.arange(len(view)), pose, rollout.X_WB, self.config, rng)
-        elif self._view_indices[r] is not None:
-            indices = self._view_indices[r].view(k)
-            sample = make_sample(rollout.cloud, indices, pose, rollout.X_WB, self.config, rng)
         else:
-            rendered = self._renderer(r).render(pose[None])
+            indices, pixels = self._view(r, k)
             sample = make_sample(
                 rollout.cloud,
-                rendered.indices[0],
+                indices,
                 pose,
                 rollout.X_WB,
                 self.config,
                 rng,
-                pixels=rendered.pixels[0],
+                pixels=pixels,
                 camera=rollout.camera,
             )
         return {
@@ -238,10 +235,15 @@ class N2MDataset(Dataset):
         simulator capture with simulator views, else the points of S the z-buffer keeps."""
         if self._sim_views:
             return self._sim_views[r].view(k)
+        return self.rollouts[r].cloud.select(self._view(r, k)[0])
+
+    def _view(self, r: int, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The indices into S of the points rollout `r`'s kept viewpoint `k` sees, and their
+        pixels: cached (no pixels: cached only where samples need none) or rendered now."""
         if self._view_indices[r] is not None:
-            return self.rollouts[r].cloud.select(self._view_indices[r].view(k))
+            return self._view_indices[r].view(k), None
         rendered = self._renderer(r).render(self.views[r].poses_WB[k][None])
-        return self.rollouts[r].cloud.select(rendered.indices[0])
+        return rendered.indices[0], rendered.pixels[0]
 
     def __getstate__(self) -> dict:
         # DataLoader workers get a copy without the renderers (rebuilt on demand, ~50 ms each).
@@ -251,10 +253,7 @@ class N2MDataset(Dataset):
 
     def _renderer(self, r: int) -> SceneRenderer:
         if r not in self._renderers:
-            rollout = self.rollouts[r]
-            self._renderers[r] = SceneRenderer(
-                rollout.cloud.xyz, rollout.camera, self.config.render
-            )
+            self._renderers[r] = self._renderer_for(self.rollouts[r])
         return self._renderers[r]
 
     def _caches_indices(self) -> bool:
