@@ -6,12 +6,16 @@ workers run one torch thread each, `initializer`; wall-clock fields such as a pr
 time of course differ):
 
 - ``Backend("local", workers=W)``: W spawned processes (`pool.run_pool`, which stops cleanly
-  on SIGTERM / Ctrl-C). With W = 1 the tasks run in this process: an exception is retried,
-  but a crash in C++ code ends the run.
+  on SIGTERM / Ctrl-C). With W = 0 the tasks run in this process (for a debugger): an
+  exception is retried, but a crash in C++ code ends the run.
 - ``Backend("ray", workers=W, address=A)``: Ray tasks, at most W in flight;
   ``ray.init(address=A)`` joins a running cluster (its nodes need this package installed and
   the repository's artifacts at the same paths), ``address=None`` starts a private local Ray
   with ``num_cpus=W`` (tests, a laptop). Ray is imported only here.
+
+On both, a worker process is replaced after ``max_tasks_per_worker`` tasks (`pool`'s module
+docstring: Drake's Python bindings leak every station a trial builds); on Ray this is the
+remote function's ``max_calls``.
 
 A task that raises, or whose worker dies (killed, out of memory, a crash in the simulator's C++
 code), is retried ``retries`` times (default once); if it fails again ``on_result`` gets a
@@ -35,7 +39,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from n2m_drake.cli import StopSignalError
-from n2m_drake.pool import STOP_SIGNALS, SignalStop, run_pool
+from n2m_drake.pool import MAX_TASKS_PER_WORKER, STOP_SIGNALS, SignalStop, run_pool
 
 BACKENDS = ("local", "ray")
 _END = object()
@@ -45,21 +49,29 @@ _END = object()
 class Backend:
     """Attributes:
     kind: ``local`` (worker processes) or ``ray``.
-    workers: processes (local) or tasks in flight (ray).
+    workers: processes (local; 0: this process) or tasks in flight (ray).
     address: Ray cluster address (``auto``, ``ray://host:10001``); None: a private local Ray.
     retries: extra attempts for a task that raised or whose worker died.
+    max_tasks_per_worker: tasks a worker process runs before a fresh one replaces it (None:
+        never); locally on average: the pool of W is replaced after W × this many.
     """
 
     kind: str = "local"
     workers: int = 2
     address: str | None = None
     retries: int = 1
+    max_tasks_per_worker: int | None = MAX_TASKS_PER_WORKER
 
     def __post_init__(self):
         if self.kind not in BACKENDS:
             raise ValueError(f"backend {self.kind!r}: choose one of {', '.join(BACKENDS)}")
-        if self.workers < 1 or self.retries < 0:
-            raise ValueError("backend: workers must be >= 1 and retries >= 0")
+        if self.workers < (1 if self.kind == "ray" else 0) or self.retries < 0:
+            raise ValueError(
+                "backend: workers must be >= 0 (local; 0: this process) or >= 1 (ray), "
+                "and retries >= 0"
+            )
+        if self.max_tasks_per_worker is not None and self.max_tasks_per_worker < 1:
+            raise ValueError("backend: max_tasks_per_worker must be >= 1 or None")
         if self.address is not None and self.kind != "ray":
             raise ValueError("backend: a Ray address needs the ray backend")
 
@@ -155,10 +167,10 @@ def run_tasks(
     if backend.kind == "ray":
         _run_ray(fn, attempts, backend, initializer)
     else:
-        _run_local(fn, attempts, backend.workers, initializer)
+        _run_local(fn, attempts, backend, initializer)
 
 
-def _run_local(fn, attempts: _Attempts, workers: int, initializer) -> None:
+def _run_local(fn, attempts: _Attempts, backend: Backend, initializer) -> None:
     in_flight: dict[int, tuple[int, Any]] = {}
     suspects: deque[tuple[int, Any]] = deque()  # were in flight when a worker died
 
@@ -185,7 +197,14 @@ def _run_local(fn, attempts: _Attempts, workers: int, initializer) -> None:
     call = functools.partial(_keyed, functools.partial(_guarded, fn))
     while True:
         try:
-            run_pool(call, next_task, record, workers=workers, initializer=initializer)
+            run_pool(
+                call,
+                next_task,
+                record,
+                workers=backend.workers,
+                initializer=initializer,
+                max_tasks_per_worker=backend.max_tasks_per_worker,
+            )
             return
         except BrokenProcessPool as e:
             # A worker died and the pool with it, taking every task in flight.
@@ -236,7 +255,9 @@ def _run_ray(fn, attempts: _Attempts, backend: Backend, initializer) -> None:
         finally:
             for s, handler in handlers.items():
                 signal.signal(s, handler)
-    remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
+    remote = ray.remote(num_cpus=1, max_retries=0, max_calls=backend.max_tasks_per_worker or 0)(
+        _ray_call
+    )
     pending: dict[Any, tuple[int, Any]] = {}
     stop = SignalStop()
     try:

@@ -108,6 +108,18 @@ def nonneg_int(text: str) -> int:
     return _number(text, int, 0)
 
 
+def add_workers_argument(parser: argparse.ArgumentParser, default: int = 2) -> None:
+    """``--workers``: trial worker processes (`pool.run_pool`; 0 runs the trials in this
+    process, for a debugger)."""
+    parser.add_argument(
+        "--workers",
+        type=nonneg_int,
+        default=default,
+        help="worker processes, each replaced by a fresh one every few trials "
+        "(0: run in this process, for a debugger; it grows ~28 MB a rollout)",
+    )
+
+
 def positive_float(text: str) -> float:
     """A finite number > 0 (steps, sizes, rates)."""
     return _number(text, float, 0.0, above=True)

@@ -7,8 +7,19 @@ manifest written atomically per result). On SIGTERM or SIGINT the parent stops s
 records the results that had already come back, terminates the workers (a task in flight is
 lost; a finished one never is) and raises :class:`~n2m_drake.cli.StopSignalError`, which
 ``cli.run_main`` prints as one line. Workers ignore SIGINT: Ctrl-C reaches the whole process
-group, and the parent alone decides how they stop. ``workers <= 1`` runs the tasks in this
-process with the same signal handling.
+group, and the parent alone decides how they stop. ``workers=0`` runs the tasks in this
+process with the same signal handling (for a debugger; see below).
+
+Workers are replaced every `MAX_TASKS_PER_WORKER` tasks. Drake 1.51.1's Python bindings never
+free a Python ``LeafSystem`` that declares a port or is added to a ``DiagramBuilder`` (a C++
+reference to the Python object that the garbage collector cannot see; found with
+``gc.get_referrers``), so every station built for a trial stays in memory with its plant,
+scene graph and renderer: ~28 MB a rollout, 19.9 GB after 2.5 h of an in-process benchmark.
+A fresh process per batch of tasks bounds that: a pool of W workers is replaced as a whole
+after W × `MAX_TASKS_PER_WORKER` tasks (which worker takes a task is the pool's choice, so one
+may run up to W × that many; ``ProcessPoolExecutor(max_tasks_per_child=…)`` would be exact,
+but it deadlocks when it replaces a worker before Python 3.13, CPython gh-115634). While a
+pool's last tasks finish, its other workers wait.
 """
 
 from __future__ import annotations
@@ -92,6 +103,10 @@ def _init_worker(initializer: Callable[[], None] | None) -> None:
         initializer()
 
 
+#: Tasks a worker process runs, on average, before it is replaced (see the module docstring):
+#: a benchmark trial (six rollouts) leaks ~170 MB in it, a collection or evaluation trial
+#: ~28 MB; a fresh process costs a few seconds of start-up and its caches.
+MAX_TASKS_PER_WORKER = 10
 #: How long terminated workers get to exit before they are killed (SIGKILL).
 TERMINATE_GRACE_S = 5.0
 #: How often the parent, waiting on its workers, looks for a stop signal.
@@ -148,18 +163,26 @@ def run_pool(
     *,
     workers: int,
     initializer: Callable[[], None] | None = None,
+    max_tasks_per_worker: int | None = MAX_TASKS_PER_WORKER,
 ) -> None:
     """Calls ``on_result(task, fn(task))`` in this process for every task, as tasks finish.
 
     ``next_task(in_flight)`` gives the next task, or None to submit nothing more (it is asked
     again after each result, so it can stop on what ``on_result`` recorded); at most
-    ``workers`` tasks are in flight. ``fn``, the tasks and the results must pickle;
-    ``initializer`` runs once per worker. Raises :class:`StopSignalError` on SIGTERM / SIGINT
-    after recording what had finished; on any error the workers are terminated, not awaited.
+    ``workers`` tasks are in flight, in ``workers`` spawned processes (``workers=0``: in this
+    process, one at a time). The pool is replaced by a fresh one after ``workers ×
+    max_tasks_per_worker`` tasks (None: never). ``fn``, the tasks and the results must
+    pickle; ``initializer`` runs once per worker process. Raises :class:`StopSignalError` on
+    SIGTERM / SIGINT after recording what had finished; on any error the workers are
+    terminated, not awaited.
     """
+    if workers < 0:
+        raise ValueError(f"workers must be >= 0, not {workers}")
+    if max_tasks_per_worker is not None and max_tasks_per_worker < 1:
+        raise ValueError(f"max_tasks_per_worker must be >= 1 or None, not {max_tasks_per_worker}")
     stop = SignalStop()
     with stop.installed():
-        if workers <= 1:
+        if workers == 0:
             if initializer is not None:
                 initializer()
             while (task := next_task(0)) is not None:
@@ -168,37 +191,49 @@ def run_pool(
                 on_result(task, result)
                 stop.check()
             return
-        pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=functools.partial(_init_worker, initializer),
-        )
-        pending: dict[concurrent.futures.Future, Any] = {}
-        finished = False
-        try:
-            while True:
-                with _sigint_blocked():  # submit spawns the workers
-                    while len(pending) < workers:
-                        task = next_task(len(pending))
-                        if task is None:
-                            break
-                        pending[pool.submit(fn, task)] = task
-                if not pending:
-                    break
-                done = _wait_first(pending, stop)
-                # Successes first: a failed future raises, and results beside it are kept.
-                for future in sorted(done, key=lambda f: f.exception() is not None):
-                    on_result(pending.pop(future), future.result())
-                stop.check()
-            finished = True
-        except StopSignalError:
-            # Results that came back before the signal are recorded, not redone.
-            for future, task in list(pending.items()):
-                if future.done() and not future.cancelled() and future.exception() is None:
-                    on_result(task, future.result())
-            raise
-        finally:
-            if finished:
-                pool.shutdown(wait=True)
-            else:
-                terminate_pool(pool)
+        quota = None if max_tasks_per_worker is None else workers * max_tasks_per_worker
+        while _run_generation(fn, next_task, on_result, stop, workers, initializer, quota):
+            pass  # the quota was spent and tasks may remain: a fresh pool takes them
+
+
+def _run_generation(fn, next_task, on_result, stop: SignalStop, workers, initializer, quota):
+    """One pool of ``workers`` processes, given at most ``quota`` tasks (None: no limit); True
+    when it stopped on its quota (a fresh pool should ask for more), False when
+    ``next_task`` had nothing more."""
+    pool = concurrent.futures.ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=functools.partial(_init_worker, initializer),
+    )
+    pending: dict[concurrent.futures.Future, Any] = {}
+    submitted = 0
+    finished = False
+    try:
+        while True:
+            with _sigint_blocked():  # submit spawns the workers
+                while len(pending) < workers and (quota is None or submitted < quota):
+                    task = next_task(len(pending))
+                    if task is None:
+                        break
+                    pending[pool.submit(fn, task)] = task
+                    submitted += 1
+            if not pending:
+                break
+            done = _wait_first(pending, stop)
+            # Successes first: a failed future raises, and results beside it are kept.
+            for future in sorted(done, key=lambda f: f.exception() is not None):
+                on_result(pending.pop(future), future.result())
+            stop.check()
+        finished = True
+    except StopSignalError:
+        # Results that came back before the signal are recorded, not redone.
+        for future, task in list(pending.items()):
+            if future.done() and not future.cancelled() and future.exception() is None:
+                on_result(task, future.result())
+        raise
+    finally:
+        if finished:
+            pool.shutdown(wait=True)
+        else:
+            terminate_pool(pool)
+    return quota is not None and submitted >= quota

@@ -28,7 +28,7 @@ import numpy as np
 from pydrake.geometry import Meshcat
 from tqdm import tqdm
 
-from n2m_drake.cli import UserError, check_output_dir, positive_int, run_main
+from n2m_drake.cli import UserError, add_workers_argument, check_output_dir, positive_int, run_main
 from n2m_drake.cpu import cpu_info
 from n2m_drake.paths import DIAGRAMS_DIR
 from n2m_drake.policies.trials import worker_init
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--seed", type=int, default=None, help="seed of the first trial")
     parser.add_argument("--trials", type=positive_int, default=1)
-    parser.add_argument("--workers", type=positive_int, default=1, help="worker processes")
+    add_workers_argument(parser, default=1)
     parser.add_argument("--output_dir", type=Path, default=Path("outputs"))
     parser.add_argument(
         "--meshcat_html", action="store_true", help="write meshcat.html of the first trial"

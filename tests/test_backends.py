@@ -37,6 +37,10 @@ def _dies_always_beside_a_slow_sibling(x: int) -> int:
     return x
 
 
+def _pid(x: int) -> int:
+    return os.getpid()
+
+
 def _always_raises(x: int) -> int:
     if x == 1:
         raise RuntimeError("simulation diverged")
@@ -105,14 +109,14 @@ def test_only_the_task_that_kills_its_worker_spends_attempts():
 
 
 def test_in_process_errors_of_the_caller_propagate():
-    """workers=1 runs in this process: an error of `on_result` (the caller's) is not a trial
+    """workers=0 runs in this process: an error of `on_result` (the caller's) is not a trial
     failure to retry."""
 
     def on_result(task, result):
         raise UserError("disk full")
 
     with pytest.raises(UserError, match="disk full"):
-        run_tasks(_square, range(2), on_result, Backend(workers=1))
+        run_tasks(_square, range(2), on_result, Backend(workers=0))
 
 
 def test_a_stop_request_in_process_is_not_a_failed_trial():
@@ -121,8 +125,24 @@ def test_a_stop_request_in_process_is_not_a_failed_trial():
 
     seen = []
     with pytest.raises(StopSignalError):
-        run_tasks(stop, range(2), lambda t, r: seen.append(r), Backend(workers=1, retries=0))
+        run_tasks(stop, range(2), lambda t, r: seen.append(r), Backend(workers=0, retries=0))
     assert seen == []
+
+
+@pytest.mark.parametrize("kind", ["local", "ray"])
+def test_workers_are_replaced_after_their_share_of_tasks(kind, request):
+    """A worker process runs at most `max_tasks_per_worker` tasks (Drake's bindings leak every
+    diagram a trial builds: a fresh process bounds it)."""
+    if kind == "ray":
+        request.getfixturevalue("ray_session")
+    out = _collect(_pid, range(6), Backend(kind, workers=1, max_tasks_per_worker=2))
+    pids = list(out.values())
+    assert os.getpid() not in pids
+    assert all(pids.count(p) <= 2 for p in pids) and len(set(pids)) >= 3, pids
+
+
+def test_workers_zero_runs_in_this_process():
+    assert set(_collect(_pid, range(3), Backend(workers=0)).values()) == {os.getpid()}
 
 
 def test_bad_backend_is_a_clear_error():
@@ -130,3 +150,9 @@ def test_bad_backend_is_a_clear_error():
         Backend("slurm")
     with pytest.raises(ValueError, match="needs the ray backend"):
         Backend("local", address="auto")
+    with pytest.raises(ValueError, match="workers must be >= 0"):
+        Backend("local", workers=-1)
+    with pytest.raises(ValueError, match="workers must be >= 0"):
+        Backend("ray", workers=0)
+    with pytest.raises(ValueError, match="max_tasks_per_worker"):
+        Backend(max_tasks_per_worker=0)

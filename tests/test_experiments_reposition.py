@@ -58,7 +58,7 @@ def test_resume_redoes_nothing_and_refuses_other_parameters(tmp_path, monkeypatc
 
     monkeypatch.setattr(reposition, "run_reposition_trial", fake)
     out = tmp_path / "r.json"
-    kwargs = {"workers": 1, "output": out}
+    kwargs = {"workers": 0, "output": out}
     reposition.run("pick", ["oracle"], 3, 5, "expert", **kwargs)
     assert done == [0, 1, 2]
     result = reposition.run("pick", ["oracle"], 5, 5, "expert", **kwargs)
@@ -78,12 +78,14 @@ def test_a_layout_reaches_every_trial_and_is_part_of_the_parameters(tmp_path, mo
 
     monkeypatch.setattr(reposition, "run_reposition_trial", fake)
     out = tmp_path / "r.json"
-    result = reposition.run("drop", ["oracle"], 2, 5, "expert", output=out, layout="pick_drop")
+    result = reposition.run(
+        "drop", ["oracle"], 2, 5, "expert", workers=0, output=out, layout="pick_drop"
+    )
     assert layouts == ["pick_drop", "pick_drop"] and result["params"]["layout"] == "pick_drop"
     with pytest.raises(UserError, match="same parameters"):  # drop's own scenes: another run
-        reposition.run("drop", ["oracle"], 2, 5, "expert", output=out)
+        reposition.run("drop", ["oracle"], 2, 5, "expert", workers=0, output=out)
     with pytest.raises(ScenarioError, match="not 'close_drawer'"):
-        reposition.run("close_drawer", ["oracle"], 1, 5, "expert", layout="pick_drop")
+        reposition.run("close_drawer", ["oracle"], 1, 5, "expert", workers=0, layout="pick_drop")
 
 
 def test_an_appearance_group_keeps_the_layout_and_gives_each_trial_its_colours(
@@ -98,16 +100,18 @@ def test_an_appearance_group_keeps_the_layout_and_gives_each_trial_its_colours(
     monkeypatch.setattr(reposition, "run_reposition_trial", fake)
     out = tmp_path / "r.json"
     group = SceneGroup("appearance", layout_seed=3)
-    result = reposition.run("pick", ["oracle"], 2, 5, "expert", output=out, scenes=group)
+    result = reposition.run("pick", ["oracle"], 2, 5, "expert", workers=0, output=out, scenes=group)
     assert seen == [
         "{layout_seed: 3, appearance_seed: 5000000}",
         "{layout_seed: 3, appearance_seed: 5000001}",
     ]
     assert result["params"]["scenes"] == {"vary": "appearance", "layout_seed": 3}
     with pytest.raises(UserError, match="same parameters"):  # the default group: other scenes
-        reposition.run("pick", ["oracle"], 2, 5, "expert", output=out)
+        reposition.run("pick", ["oracle"], 2, 5, "expert", workers=0, output=out)
     with pytest.raises(UserError, match="no scene count"):
-        reposition.run("pick", ["oracle"], 1, 5, "expert", scenes=SceneGroup(count=2, per_scene=1))
+        reposition.run(
+            "pick", ["oracle"], 1, 5, "expert", workers=0, scenes=SceneGroup(count=2, per_scene=1)
+        )
 
 
 def test_a_retrained_policy_at_the_same_path_does_not_resume(tmp_path, monkeypatch):
@@ -115,11 +119,11 @@ def test_a_retrained_policy_at_the_same_path_does_not_resume(tmp_path, monkeypat
     policy = tmp_path / "cnn.pt"
     shutil.copyfile("artifacts/policies/pick/cnn.pt", policy)
     out = tmp_path / "r.json"
-    reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=1, output=out)
-    reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=1, output=out)  # resumes
+    reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=0, output=out)
+    reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=0, output=out)  # resumes
     shutil.copyfile("artifacts/policies/drop/cnn.pt", policy)  # another network, same path
     with pytest.raises(UserError, match="same parameters"):
-        reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=1, output=out)
+        reposition.run("pick", ["oracle"], 2, 5, str(policy), workers=0, output=out)
 
 
 def test_a_trial_that_fails_every_attempt_is_a_recorded_failure(tmp_path, monkeypatch):
@@ -130,7 +134,7 @@ def test_a_trial_that_fails_every_attempt_is_a_recorded_failure(tmp_path, monkey
 
     monkeypatch.setattr(reposition, "run_reposition_trial", flaky)
     out = tmp_path / "r.json"
-    result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=1, output=out)
+    result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=0, output=out)
     row = result["trials"][1]
     assert row["oracle"] == {"success": False, "reason": "trial_error", "pose": None}
     assert "simulation diverged" in row["error"] and row["attempts"] == 2
@@ -139,11 +143,11 @@ def test_a_trial_that_fails_every_attempt_is_a_recorded_failure(tmp_path, monkey
     # A rerun tries the failed trial again (a transient failure is not kept for good) and
     # reports only the trials asked for.
     monkeypatch.setattr(reposition, "run_reposition_trial", lambda t: _row(t.index, oracle=(1, 0)))
-    result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=1, output=out)
+    result = reposition.run("pick", ["oracle"], 3, 5, "expert", workers=0, output=out)
     assert result["summary"]["oracle"]["successes"] == 3
     assert "error" not in result["trials"][1] and result["trials"][1]["navigation_pose"]
     with pytest.raises(UserError, match="already holds 3 trials"):  # no silent truncation
-        reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out)
+        reposition.run("pick", ["oracle"], 2, 5, "expert", workers=0, output=out)
 
 
 def _columns(calls):
@@ -165,7 +169,7 @@ def n2m_run(tmp_path, monkeypatch):
     checkpoint = tmp_path / "n2m.pt"
     checkpoint.write_bytes(b"first")
     out = tmp_path / "r.json"
-    return calls, checkpoint, {"workers": 1, "output": out, "checkpoint": str(checkpoint)}
+    return calls, checkpoint, {"workers": 0, "output": out, "checkpoint": str(checkpoint)}
 
 
 def test_a_retrained_checkpoint_reruns_its_column_alone(n2m_run):
@@ -203,21 +207,21 @@ def test_added_predictors_fill_in_the_finished_trials_and_none_are_dropped(tmp_p
     calls = []
     monkeypatch.setattr(reposition, "run_reposition_trial", _columns(calls))
     out = tmp_path / "r.json"
-    reposition.run("pick", ["oracle"], 2, 5, "expert", workers=1, output=out, command="c1")
+    reposition.run("pick", ["oracle"], 2, 5, "expert", workers=0, output=out, command="c1")
     calls.clear()
     result = reposition.run(
-        "pick", ["oracle", "stay"], 3, 5, "expert", workers=1, output=out, command="c2"
+        "pick", ["oracle", "stay"], 3, 5, "expert", workers=0, output=out, command="c2"
     )
     assert result["commands"] == ["c1", "c2"]  # the file says how each column was made
     assert calls == [(0, ("stay",)), (1, ("stay",)), (2, ("oracle", "stay"))]
     assert result["summary"]["stay"]["trials"] == result["summary"]["oracle"]["trials"] == 3
-    result = reposition.run("pick", ["stay"], 3, 5, "expert", workers=1, output=out)
+    result = reposition.run("pick", ["stay"], 3, 5, "expert", workers=0, output=out)
     assert set(result["summary"]) == {"oracle", "stay"}  # asking for fewer keeps the rest
 
 
 def test_mobipi_without_demonstrations_is_a_clear_error(tmp_path):
     with pytest.raises(UserError, match="--mobipi_demos"):
-        reposition.run("pick", ["mobipi"], 1, 5, "expert", workers=1,
+        reposition.run("pick", ["mobipi"], 1, 5, "expert", workers=0,
                        mobipi_demos=str(tmp_path / "none"))  # fmt: skip
 
 

@@ -14,10 +14,12 @@ from n2m_drake.n2m.train_config import parse_args as parse_train_args
 
 def test_data_efficiency_trains_every_count_with_every_seed():
     runs = study.variants("data_efficiency", seeds=3, quick=False)
-    assert [v.value for v in runs[:4]] == ["5", "5", "5", "10"]
+    # Seed-major: a whole curve at seed 0 comes first.
+    assert [(v.value, v.seed) for v in runs[:6]] == [
+        ("5", 0), ("10", 0), ("20", 0), ("40", 0), ("70", 0), ("5", 1)]  # fmt: skip
     assert len(runs) == 5 * 3 and len({v.name for v in runs}) == 15
-    assert runs[4].name == "data_efficiency_10_s1"
-    assert runs[4].train_args == ("--max_rollouts", "10", "--seed", "1")
+    assert runs[6].name == "data_efficiency_10_s1"
+    assert runs[6].train_args == ("--max_rollouts", "10", "--seed", "1")
     # Unseeded studies train each value once; --quick keeps the first two values, one seed.
     assert [v.value for v in study.variants("viewpoints", 3, False)] == [
         "0", "10", "30", "100", "300", "1000"]  # fmt: skip
@@ -33,8 +35,8 @@ def test_data_efficiency_trains_every_count_with_every_seed():
 
 def test_generalization_trains_on_the_first_scenes_and_tests_in_the_collections_group(tmp_path):
     runs = study.variants("generalization", seeds=2, quick=False)
-    assert [v.value for v in runs[::2]] == ["1", "2", "3", "4", "5"]
-    assert runs[3].train_args == ("--max_scenes", "2", "--seed", "1")
+    assert [v.value for v in runs[:5]] == ["1", "2", "3", "4", "5"]
+    assert runs[6].train_args == ("--max_scenes", "2", "--seed", "1")
     manifest = {"collect": {"scenes": {"vary": "appearance", "layout_seed": 4, "count": 5,
                                        "per_scene": 10}}}  # fmt: skip
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))

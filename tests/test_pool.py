@@ -1,4 +1,5 @@
-"""Worker pools stop on SIGTERM without waiting for a worker that ignores it."""
+"""Worker pools stop on SIGTERM without waiting for a worker that ignores it, and replace
+their processes after a number of tasks."""
 
 import os
 import signal
@@ -44,3 +45,40 @@ def test_sigterm_stops_the_pool_even_when_a_worker_ignores_it(tmp_path):
     assert any(os.path.exists(f) for f in flags)  # the signal came while a task ran
     assert results == []  # nothing finished, nothing recorded
     assert elapsed < 45, f"the pool waited {elapsed:.0f} s for a worker that ignored SIGTERM"
+
+
+def _pid_of(task: int) -> tuple[int, int]:
+    return task, os.getpid()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_worker_processes_are_replaced_every_few_tasks(workers):
+    """Every task runs once; a pool of W processes is replaced by a fresh one after
+    W × `max_tasks_per_worker` tasks (which of its processes takes a task is the pool's
+    choice), so no process runs more than that."""
+    tasks = iter(range(7))
+    seen: dict[int, int] = {}
+    asked = []
+
+    def next_task(in_flight):
+        asked.append(in_flight)
+        return next(tasks, None)
+
+    run_pool(_pid_of, next_task, lambda t, r: seen.update([r]), workers=workers,
+             max_tasks_per_worker=2)  # fmt: skip
+    assert sorted(seen) == list(range(7))
+    pids = list(seen.values())
+    assert os.getpid() not in pids
+    assert max(pids.count(p) for p in pids) <= 2 * workers, pids
+    assert len(set(pids)) >= -(-7 // (2 * workers)), pids  # a pool per quota at least
+
+
+def test_workers_zero_runs_in_this_process_and_bad_counts_are_errors():
+    tasks = iter(range(3))
+    seen = []
+    run_pool(_pid_of, lambda _: next(tasks, None), lambda t, r: seen.append(r[1]), workers=0)
+    assert seen == [os.getpid()] * 3
+    with pytest.raises(ValueError, match="workers must be >= 0"):
+        run_pool(_pid_of, lambda _: None, lambda t, r: None, workers=-1)
+    with pytest.raises(ValueError, match="max_tasks_per_worker"):
+        run_pool(_pid_of, lambda _: None, lambda t, r: None, workers=1, max_tasks_per_worker=0)

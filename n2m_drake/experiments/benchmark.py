@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from n2m_drake.backends import BACKENDS
-from n2m_drake.cli import UserError, positive_int, run_main
+from n2m_drake.cli import UserError, add_workers_argument, positive_int, run_main
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.n2m_tables import benchmark_result_table, load_json
 from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
@@ -250,7 +250,7 @@ def main(argv=None) -> int:
         "artifacts/checkpoints/<task>.pt for cnn, <task>_<policy>.pt for another)",
     )
     parser.add_argument("--mobipi_demos", help="default outputs/demos/<task>_wide")
-    parser.add_argument("--workers", type=positive_int, default=2)
+    add_workers_argument(parser)
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument("--ray_address")
     parser.add_argument("--output_dir", type=Path, required=True)

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from n2m_drake.backends import BACKENDS, Backend, TaskFailed, run_tasks
-from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
+from n2m_drake.cli import UserError, add_workers_argument, check_output_file, positive_int, run_main
 from n2m_drake.experiments.reposition_resume import merge_previous, missing_columns
 from n2m_drake.experiments.reposition_trial import (
     PREDICTORS,
@@ -273,7 +273,7 @@ def main(argv=None) -> int:
         "Mobi-π's reference observations stay the demonstrations'",
     )
     add_vary_arguments(parser, "the trials' scenes")
-    parser.add_argument("--workers", type=positive_int, default=2, help="processes / in flight")
+    add_workers_argument(parser)
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument("--ray_address", help="Ray cluster (default: start a local Ray)")
     parser.add_argument("--output", type=Path, required=True)

@@ -63,7 +63,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from n2m_drake.backends import BACKENDS
-from n2m_drake.cli import UserError, positive_int, run_main
+from n2m_drake.cli import UserError, add_workers_argument, positive_int, run_main
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.benchmark import mean_std
 from n2m_drake.experiments.n2m_tables import load_json
@@ -143,7 +143,9 @@ STUDY_NAMES = tuple(_studies(None))
 
 
 def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None) -> list[Variant]:
-    """The study's training runs, in order (value-major, then seed)."""
+    """The study's training runs, in order: every value with seed 0, then every value with
+    seed 1, … (an interrupted study has a whole curve at the first seeds, not a few values at
+    every seed)."""
     spec = _studies(pretrained)[study]
     if study == "pretrained" and not pretrained:
         raise UserError("--study pretrained needs --pretrained ENCODER.pt (from n2m.pretrain)")
@@ -156,8 +158,8 @@ def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None)
             k,
             (*spec.flags[value], "--seed", str(k)),
         )
-        for value in values
         for k in seed_list
+        for value in values
     ]
 
 
@@ -381,7 +383,7 @@ def main(argv=None) -> int:
     parser.add_argument("--pretrained", help="encoder.pt for --study pretrained")
     parser.add_argument("--policy", help="default artifacts/policies/<task>/cnn.pt")
     parser.add_argument("--quick", action="store_true", help="a smoke run of seconds per step")
-    parser.add_argument("--workers", type=positive_int, default=2)
+    add_workers_argument(parser)
     parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument("--ray_address")
     parser.add_argument("--output_dir", type=Path, required=True)

@@ -11,7 +11,7 @@ from n2m_drake.runs import write_png
 
 
 def ordered_values(result: dict) -> list[str]:
-    """The study's values in its run order (value-major, as planned): its JSON is written
+    """The study's values in the order planned (their first runs, at seed 0): its JSON is written
     with sorted keys, which would put "10" before "5"."""
     values = result["aggregate"]["values"]
     run_values = (run.get("value") for run in result.get("runs", []))

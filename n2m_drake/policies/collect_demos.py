@@ -26,7 +26,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from n2m_drake.cli import StopSignalError, UserError, check_output_dir, positive_int, run_main
+from n2m_drake.cli import (
+    StopSignalError,
+    UserError,
+    add_workers_argument,
+    check_output_dir,
+    positive_int,
+    run_main,
+)
 from n2m_drake.policies.demos import DemoWriter
 from n2m_drake.policies.rollout import StartPose
 from n2m_drake.policies.trials import PolicySpec, TrialSpec, run_trials
@@ -91,7 +98,7 @@ def main(argv=None) -> int:
         "--num", type=positive_int, required=True, help="episodes to record in total"
     )
     parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--workers", type=positive_int, default=2)
+    add_workers_argument(parser)
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     for name, unit in (("depth", "m"), ("lateral", "m"), ("yaw", "deg")):
         parser.add_argument(

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from n2m_drake.cli import (
     UserError,
+    add_workers_argument,
     check_output_dir,
     check_output_file,
     nonneg_float,
@@ -159,7 +160,7 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", default=None, help="expert | name | checkpoint.pt")
     parser.add_argument("--poses", default="reference")
     parser.add_argument("--trials", type=positive_int, default=20)
-    parser.add_argument("--workers", type=positive_int, default=2)
+    add_workers_argument(parser)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--grid_half_m", type=nonneg_float, default=0.3)
     parser.add_argument("--grid_step_m", type=positive_float, default=0.1)

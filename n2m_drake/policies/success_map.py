@@ -22,7 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from n2m_drake.cli import check_output_file, nonneg_float, positive_float, positive_int, run_main
+from n2m_drake.cli import (
+    add_workers_argument,
+    check_output_file,
+    nonneg_float,
+    positive_float,
+    positive_int,
+    run_main,
+)
 from n2m_drake.policies.evaluate import evaluate, make_trials, resolve_policy
 from n2m_drake.runs import write_figure, write_json
 from n2m_drake.tasks import make_task, task_names
@@ -95,7 +102,7 @@ def main(argv=None) -> int:
     parser.add_argument("--trials", type=positive_int, default=3, help="trials per grid cell")
     parser.add_argument("--half_m", type=nonneg_float, default=0.3)
     parser.add_argument("--step_m", type=positive_float, default=0.1)
-    parser.add_argument("--workers", type=positive_int, default=2)
+    add_workers_argument(parser)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--heading", choices=("face_target", "reference"), default="face_target",

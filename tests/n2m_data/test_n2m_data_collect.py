@@ -56,29 +56,31 @@ def test_stops_at_successes_and_resumes_after_a_kill(tmp_path, fake_trials):
     spec = PolicySpec("expert")
     fake_trials["die_at"] = 4
     with pytest.raises(KeyboardInterrupt):
-        collect_module.collect("pick", spec, tmp_path, 5, progress=False)
+        collect_module.collect("pick", spec, tmp_path, 5, progress=False, workers=0)
     manifest = read_manifest(tmp_path)
     assert [e["index"] for e in manifest["rollouts"]] == [0, 1, 2, 3]  # only trial 4 is lost
     fake_trials["die_at"] = None
-    stats = collect_module.collect("pick", spec, tmp_path, 5, progress=False)
+    stats = collect_module.collect("pick", spec, tmp_path, 5, progress=False, workers=0)
     assert fake_trials["indices"] == [0, 1, 2, 3, 4, 5, 6]  # nothing done twice
     assert (stats["successes"], stats["attempts"]) == (5, 7)
     # Asking again for what is there runs nothing; other parameters are refused.
-    collect_module.collect("pick", spec, tmp_path, 5, progress=False)
+    collect_module.collect("pick", spec, tmp_path, 5, progress=False, workers=0)
     assert len(fake_trials["indices"]) == 7
     with pytest.raises(UserError, match="use the same parameters"):
-        collect_module.collect("pick", spec, tmp_path, 6, base_seed=1, progress=False)
+        collect_module.collect("pick", spec, tmp_path, 6, base_seed=1, progress=False, workers=0)
 
 
 def test_max_attempts_bounds_a_hopeless_collection(tmp_path, fake_trials):
     stats = collect_module.collect(
-        "pick", PolicySpec("expert"), tmp_path, 50, max_attempts=4, progress=False
+        "pick", PolicySpec("expert"), tmp_path, 50, max_attempts=4, progress=False, workers=0
     )
     assert stats["attempts"] == 4 and stats["successes"] == 3
 
 
 def test_real_pick_trial_records_scene_and_camera(tmp_path):
-    stats = collect_module.collect("pick", PolicySpec("expert"), tmp_path, 1, progress=False)
+    stats = collect_module.collect(
+        "pick", PolicySpec("expert"), tmp_path, 1, progress=False, workers=0
+    )
     assert stats["successes"] == 1
     entry = read_manifest(tmp_path)["rollouts"][-1]
     rollout = load_rollout(tmp_path / entry["file"])
@@ -122,18 +124,24 @@ def test_layouts_take_turns_per_round_of_reference_poses(tmp_path, fake_trials):
     assert [collect_module.trial_layout(i, ("a", "b"), 2) for i in range(6)] == list("aabbaa")
     assert collect_module.trial_layout(5, (), 2) is None
     collect_module.collect(
-        "drop", PolicySpec("expert"), tmp_path, 4, layouts=("drop", "pick_drop"), progress=False
+        "drop",
+        PolicySpec("expert"),
+        tmp_path,
+        4,
+        layouts=("drop", "pick_drop"),
+        progress=False,
+        workers=0,
     )
     assert fake_trials["layouts"][:4] == ["drop", "pick_drop", "drop", "pick_drop"]
     assert read_manifest(tmp_path)["collect"]["layouts"] == ["drop", "pick_drop"]
     with pytest.raises(UserError, match="use the same parameters"):  # not mixed into one set
-        collect_module.collect("drop", PolicySpec("expert"), tmp_path, 5, progress=False)
+        collect_module.collect("drop", PolicySpec("expert"), tmp_path, 5, progress=False, workers=0)
 
 
 def test_a_layout_that_does_not_run_the_task_is_refused_before_any_trial(tmp_path, fake_trials):
     with pytest.raises(ScenarioError, match="not 'pick'"):
         collect_module.collect(
-            "pick", PolicySpec("expert"), tmp_path, 1, layouts=("drop",), progress=False
+            "pick", PolicySpec("expert"), tmp_path, 1, layouts=("drop",), progress=False, workers=0
         )
     assert fake_trials["indices"] == []
 
@@ -186,7 +194,9 @@ def fake_scene_trials(monkeypatch, scene_factory):
 def test_scene_groups_fill_each_scene_in_turn_and_resume(tmp_path, fake_scene_trials):
     spec = PolicySpec("expert")
     group = SceneGroup("appearance", layout_seed=7, count=3, per_scene=2)
-    stats = collect_module.collect("pick", spec, tmp_path, 6, scenes=group, progress=False)
+    stats = collect_module.collect(
+        "pick", spec, tmp_path, 6, scenes=group, progress=False, workers=0
+    )
     assert stats["successes"] == 6
     assert [(i, k) for i, k, _ in fake_scene_trials] == [
         (0, 0), (1, 0), (2, 0), (3, 1), (4, 1), (5, 1), (6, 2), (7, 2), (8, 2),
@@ -199,11 +209,11 @@ def test_scene_groups_fill_each_scene_in_turn_and_resume(tmp_path, fake_scene_tr
         "vary": "appearance", "layout_seed": 7, "count": 3, "per_scene": 2,
     }  # fmt: skip
     # Done: a rerun runs nothing; another grouping is refused.
-    collect_module.collect("pick", spec, tmp_path, 6, scenes=group, progress=False)
+    collect_module.collect("pick", spec, tmp_path, 6, scenes=group, progress=False, workers=0)
     assert len(fake_scene_trials) == 9
     with pytest.raises(UserError, match="use the same parameters"):
         other = SceneGroup("layout", count=3, per_scene=2)
-        collect_module.collect("pick", spec, tmp_path, 6, scenes=other, progress=False)
+        collect_module.collect("pick", spec, tmp_path, 6, scenes=other, progress=False, workers=0)
 
 
 def test_a_hopeless_scene_spends_only_its_share_of_the_attempts(
@@ -222,7 +232,14 @@ def test_a_hopeless_scene_spends_only_its_share_of_the_attempts(
     monkeypatch.setattr(collect_module, "run_collect_trial", fake)
     group = SceneGroup("layout", count=2, per_scene=2)
     stats = collect_module.collect(
-        "pick", PolicySpec("expert"), tmp_path, 4, scenes=group, max_attempts=6, progress=False
+        "pick",
+        PolicySpec("expert"),
+        tmp_path,
+        4,
+        scenes=group,
+        max_attempts=6,
+        progress=False,
+        workers=0,
     )
     scenes = [e["scene"] for e in read_manifest(tmp_path)["rollouts"]]
     assert scenes == [0, 0, 0, 1, 1]  # scene 0 spent its 3 attempts; scene 1 still got its 2

@@ -14,7 +14,7 @@ def test_serial_and_parallel_agree():
     trials = make_trials("pick", "region:collection", 2, seed=4)
     spec = PolicySpec("expert")
     serial, parallel = {}, {}
-    run_trials(trials, spec, lambda t, o: serial.update({t.index: _strip(o)}), workers=1)
+    run_trials(trials, spec, lambda t, o: serial.update({t.index: _strip(o)}), workers=0)
     run_trials(trials, spec, lambda t, o: parallel.update({t.index: _strip(o)}), workers=2)
     assert serial == parallel
     # Region draws differ between trials but are fixed by the seed.

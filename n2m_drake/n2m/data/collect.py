@@ -53,6 +53,7 @@ from tqdm import tqdm
 from n2m_drake.cli import (
     StopSignalError,
     UserError,
+    add_workers_argument,
     check_output_dir,
     positive_int,
     run_main,
@@ -316,7 +317,7 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", default="expert", help="expert, or a checkpoint path")
     parser.add_argument("--successes", type=positive_int, required=True, help="successful rollouts")
     parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--workers", type=positive_int, default=2)
+    add_workers_argument(parser)
     parser.add_argument("--seed", type=int, default=0, help="base seed")
     parser.add_argument(
         "--region", default="collection", choices=("collection", "reachability", "task_area")
