@@ -78,7 +78,7 @@ from n2m_drake.perception.cloud import DepthView, PointCloudXYZRGB
 from n2m_drake.perception.held import HeldObjects
 from n2m_drake.perception.point_cloud_system import PointCloudSystem
 from n2m_drake.perception.stitch import capture_yaws, stitch
-from n2m_drake.scenario import Scenario
+from n2m_drake.scenario import Scenario, load_scenario
 from n2m_drake.scene import apply_appearance, layout_rng, randomize_directives
 
 BASE_INSTANCE = "mobile_base"
@@ -428,8 +428,6 @@ def main(argv=None) -> int:
     """``python -m n2m_drake.station --graphviz diagrams/station.svg``: render the diagram."""
     import argparse
     import subprocess
-
-    from n2m_drake.scenario import load_scenario
 
     parser = argparse.ArgumentParser(prog="python -m n2m_drake.station", description=main.__doc__)
     parser.add_argument("--scenario_file", required=True)

@@ -22,7 +22,7 @@ Reported:
 - ``n2m_dist_label_m`` / ``_yaw_to_label_deg``: to the rollout's own successful pose; the same
   for the task's reference pose (``reference_*``, the demonstrations' pose of the label's mode);
 - ``capture_shift_prediction_m_median``: how far the predicted world pose moves when the same
-  scene is captured 0.3 m to either side of the first navigation pose (the capture-pose leak
+  scene is captured 0.3 m to either side of each navigation pose (the capture-pose leak
   check: a model that reads where the cloud was taken from moves with it; sides the robot
   cannot stand at or does not see the target from are left out);
   ``capture_shift_prediction_m_median_ci95``: a seeded bootstrap 95 % interval of that median
@@ -151,7 +151,8 @@ def _move_in_spread(move_W: np.ndarray, covariance_W: np.ndarray) -> tuple[float
 
 def median_ci95(values, resamples: int = 2000, seed: int = 0) -> list[float] | None:
     """A seeded percentile-bootstrap 95 % interval of the median of `values` (None when
-    empty): with ~30 capture-shift pairs a median of 0.033 m may or may not be under 0.03."""
+    empty): with ~30 capture-shift pairs a median of 0.033 m may or may not be under 0.03
+    (one navigation pose per rollout, before the check ran at every one of them)."""
     values = np.asarray(values, dtype=np.float64)
     if len(values) == 0:
         return None
@@ -169,6 +170,35 @@ def _gap(a_W: np.ndarray, b_W: np.ndarray) -> tuple[float, float]:
 
 def _label_mode(rollout, reference_W: np.ndarray) -> int:
     return int(np.argmin(np.linalg.norm(reference_W[:, :2] - rollout.X_WB[:2], axis=1)))
+
+
+def _capture_shifts(task, station, context, inference, nav, base, p_WTarget, seed) -> list[dict]:
+    """The capture-pose check at one navigation pose: the same scene captured `SHIFT_M` to
+    either side of `nav` should give (nearly) the same world pose as `base`, the prediction
+    from `nav` (a side the robot cannot stand at, or from which the camera does not see the
+    target, is left out). Per side: the move (m), measured against `base`'s mode
+    (`_move_in_spread`), and its signed part along the offset (a leak follows it). Leaves the
+    robot at the last side tried (the task state reset as trial `seed`'s, as at `nav`)."""
+    base_covariance_W = _mode_covariance_W(base, nav)
+    out = []
+    for side in (-1.0, 1.0):
+        moved = offset_pose(nav, 0.0, side * SHIFT_M)
+        place_robot(task, station, context, moved, seed)
+        if (
+            start_in_collision(station, context) is not None
+            or station.target_visibility(context, p_WTarget) is not None
+        ):
+            continue
+        shifted = inference.predict(station.capture_cloud(context), moved)
+        move_W = shifted.X_WB[:2] - base.X_WB[:2]
+        out.append(
+            {
+                "move_m": _gap(shifted.X_WB, base.X_WB)[0],
+                "spread": _move_in_spread(move_W, base_covariance_W),
+                "along_offset_m": float(np.dot(move_W, (moved[:2] - nav[:2]) / SHIFT_M)),
+            }
+        )
+    return out
 
 
 def evaluate(
@@ -228,11 +258,10 @@ def evaluate(
             task, station, context, rng, views, _label_mode(rollout, reference_W), rollout.seed
         )
         renderer = SceneRenderer(rollout.cloud.xyz, rollout.camera, augment.render)
+        p_WTarget = task.target_position(station, context)
         for k, nav in enumerate(navs):
             place_robot(task, station, context, nav, rollout.seed)
             real = inference.predict(station.capture_cloud(context), nav)
-            if k == 0:  # reused by the capture-shift check below
-                first_real = real
             rendered_view = rollout.cloud.select(renderer.render(nav[None]).indices[0])
             rendered = inference.predict(rendered_view, nav)
             row = {"rollout": rollout.index, "view": k, "navigation_pose": nav.tolist()}
@@ -265,30 +294,14 @@ def evaluate(
             row.update(_spread(covariance_W))
             row["inference_ms"] = real.timing_ms["total"]
             rows.append(row)
-        # The capture-pose check: the same scene captured 0.3 m to either side of the first
-        # navigation pose should give (nearly) the same world pose (a side the robot cannot
-        # stand at, or from which the camera does not see the target, is left out).
-        nav, base = navs[0], first_real
-        base_covariance_W = _mode_covariance_W(base, nav)
-        base_sigma = _spread(base_covariance_W)["mode_sigma_m"]
-        p_WTarget = task.target_position(station, context)
-        for side in (-1.0, 1.0):
-            moved = offset_pose(nav, 0.0, side * SHIFT_M)
-            place_robot(task, station, context, moved, rollout.seed)
-            if (
-                start_in_collision(station, context) is not None
-                or station.target_visibility(context, p_WTarget) is not None
-            ):
-                continue
-            shifted = inference.predict(station.capture_cloud(context), moved)
-            shifts.append(_gap(shifted.X_WB, base.X_WB)[0])
-            shift_spreads.append(
-                _move_in_spread(shifted.X_WB[:2] - base.X_WB[:2], base_covariance_W)
+            moves = _capture_shifts(
+                task, station, context, inference, nav, real, p_WTarget, rollout.seed
             )
-            # Signed: the part of the move along the capture offset (a leak follows it).
-            offset = (moved[:2] - nav[:2]) / SHIFT_M
-            follows.append(float(np.dot(shifted.X_WB[:2] - base.X_WB[:2], offset)))
-            sigmas.append(base_sigma)
+            for shift in moves:
+                shifts.append(shift["move_m"])
+                shift_spreads.append(shift["spread"])
+                follows.append(shift["along_offset_m"])
+                sigmas.append(row["mode_sigma_m"])
 
     def med(key):
         return float(statistics.median(row[key] for row in rows))

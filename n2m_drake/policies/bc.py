@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from n2m_drake.policies.demos import (
     DemoFormatError,
+    DemoWriter,
     Episode,
     load_demos,
     read_manifest,
@@ -471,8 +472,6 @@ def write_synthetic_demos(
     The TCP follows the action with 2 mm noise, so a policy must read both inputs.
     Used by the tests and the sanity check; not a manipulation task.
     """
-    from n2m_drake.policies.demos import DemoWriter
-
     rng = np.random.default_rng(seed)
     writer = DemoWriter(root, task, metadata={"synthetic": True})
     side = max(2, image_size // 12)

@@ -15,8 +15,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from n2m_drake.policies.registry import load_policy
 from n2m_drake.policies.rollout import Outcome, StartPose, rollout
 from n2m_drake.pool import run_pool
+from n2m_drake.tasks import make_task
 
 
 @dataclass(frozen=True)
@@ -50,8 +52,6 @@ def make_policy(spec: PolicySpec, task):
     if spec.kind == "learned":
         key = (spec.kind, spec.checkpoint)
         if key not in _POLICY_CACHE:
-            from n2m_drake.policies.registry import load_policy
-
             _POLICY_CACHE[key] = load_policy(spec.checkpoint)
         return _POLICY_CACHE[key]
     raise ValueError(f"unknown policy kind {spec.kind!r} (expert or learned)")
@@ -68,8 +68,6 @@ def check_policy(spec: PolicySpec) -> PolicySpec:
 
 def run_trial(trial: TrialSpec, policy_spec: PolicySpec) -> Outcome:
     """One trial in this process."""
-    from n2m_drake.tasks import make_task
-
     task = make_task(trial.task)
     policy = make_policy(policy_spec, task)
     return rollout(
