@@ -5,7 +5,7 @@ import json
 import pytest
 
 from n2m_drake.cli import UserError
-from n2m_drake.experiments import report
+from n2m_drake.experiments import n2m_tables, report
 from n2m_drake.experiments.study_report import studies_table
 
 
@@ -76,12 +76,18 @@ def test_n2m_table_reports_real_captures_and_labels_rendered_ones(tmp_path):
     real = {**common, "input": "real head-camera captures at navigation poses",
             "n2m_yaw_to_label_deg_median": 6.0, "rendered_nll_mean": -2.5,
             "rendered_n2m_dist_label_m_median": 0.08, "render_gap_m_median": 0.123,
-            "render_gap_deg_median": 4.0, "capture_shift_prediction_m_median": 0.021}  # fmt: skip
+            "render_gap_deg_median": 4.0, "capture_shift_prediction_m_median": 0.021,
+            "capture_shift_prediction_m_median_ci95": [0.015, 0.03], "capture_shift_pairs": 300,
+            "capture_shift_at": "every navigation pose"}  # fmt: skip
     _checkpoint(tmp_path, "pick", real)
     _checkpoint(tmp_path, "drop", common)  # an older, re-rendered-only evaluation
     lines = report.n2m_table(tmp_path)
     pick = next(line for line in lines if line.startswith("| pick |"))
-    assert "| -1.50 |" in pick and "0.123 m, 4.0°" in pick and "| 0.021 m |" in pick
+    assert "| -1.50 |" in pick and "0.123 m, 4.0°" in pick
+    assert "| 0.021 m [0.015–0.030], 300 pairs |" in pick
+    # An evaluation from before the check ran at every navigation pose says so.
+    old = {k: v for k, v in real.items() if k != "capture_shift_at"}
+    assert "(first pose of each rollout only)" in n2m_tables._capture_median(old)
     drop = next(line for line in lines if line.startswith("| drop |"))
     rendered_header = next(i for i, line in enumerate(lines) if "re-rendered views" in line)
     assert lines.index(drop) > rendered_header > lines.index(pick)

@@ -49,10 +49,26 @@ def _real_row(e: dict, train: dict, label: str) -> str:
     )
 
 
-def _capture_cell(e: dict) -> str:
-    """The capture-shift median, with (where evaluated) its signed mean along the offset and
-    the median move in units of the prediction's own spread σ."""
+def _capture_median(e: dict) -> str:
+    """The capture-shift median with its bootstrap interval and pair count; an evaluation from
+    before the check ran at every navigation pose (one per rollout) says so."""
     cell = _fmt(e.get("capture_shift_prediction_m_median"), 3, " m")
+    if e.get("capture_shift_prediction_m_median") is None:
+        return cell
+    ci = e.get("capture_shift_prediction_m_median_ci95")
+    if ci:
+        cell += f" [{ci[0]:.3f}–{ci[1]:.3f}]"
+    if "capture_shift_pairs" in e:
+        cell += f", {e['capture_shift_pairs']} pairs"
+    if "capture_shift_at" not in e:
+        cell += " (first pose of each rollout only)"
+    return cell
+
+
+def _capture_cell(e: dict) -> str:
+    """The capture-shift median (`_capture_median`), with (where evaluated) its signed mean
+    along the offset and the median move in units of the prediction's own spread σ."""
+    cell = _capture_median(e)
     if e.get("capture_shift_along_offset_m_mean") is not None:
         cell += (
             f" (along {e['capture_shift_along_offset_m_mean']:+.3f} m; "
@@ -229,7 +245,7 @@ def view_source_table(root: Path) -> list[str]:
             f"{e['n2m_yaw_to_label_deg_median']:.1f}° "
             f"({e['reference_dist_label_m_median']:.3f} m) | "
             f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° | "
-            f"{_fmt(e.get('capture_shift_prediction_m_median'), 3, ' m')} | {closed} |"
+            f"{_capture_median(e)} | {closed} |"
         )
         commands.append(
             f"- {path.relative_to(root)}: `{train.get('command', '')}`; `{e.get('command', '')}`"

@@ -323,6 +323,7 @@ def evaluate(
         "capture_shift_prediction_m_median": float(np.median(shifts)) if shifts else None,
         "capture_shift_prediction_m_median_ci95": median_ci95(shifts),
         "capture_shift_pairs": len(shifts),
+        "capture_shift_at": "every navigation pose",  # before: the first of each rollout
         "capture_shift_prediction_m": [float(v) for v in shifts],
         "capture_shift_along_offset_m": [float(v) for v in follows],
         "capture_shift_sigma_m": [float(v) for v in sigmas],
