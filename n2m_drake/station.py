@@ -68,15 +68,9 @@ from n2m_drake.control.base import BaseController
 from n2m_drake.control.ik import TCP_FRAME
 from n2m_drake.models import make_parser
 from n2m_drake.perception.camera import CameraIntrinsics
-from n2m_drake.perception.cameras import (
-    add_rgbd_sensor,
-    free_body_labels,
-    free_joint,
-    robot_render_labels,
-)
+from n2m_drake.perception.cameras import add_rgbd_sensor, free_joint
 from n2m_drake.perception.cloud import DepthView, PointCloudXYZRGB
-from n2m_drake.perception.held import HeldObjects
-from n2m_drake.perception.point_cloud_system import PointCloudSystem
+from n2m_drake.perception.point_cloud_system import PointCloudSystem, add_point_cloud_system
 from n2m_drake.perception.stitch import capture_yaws, stitch
 from n2m_drake.scenario import Scenario, load_scenario
 from n2m_drake.scene import apply_appearance, layout_rng, randomize_directives
@@ -342,26 +336,15 @@ def build_station(scenario: Scenario, meshcat: Meshcat | None = None) -> Station
         builder, plant, scene_graph, scenario.policy_camera
     )
 
-    intrinsics = CameraIntrinsics.from_drake(depth_camera.core().intrinsics())
-    X_BC = depth_camera.core().sensor_pose_in_camera_body()
-    robot_labels = robot_render_labels(plant, scene_graph, (base_instance, arm_instance))
-    tcp = plant.GetFrameByName(TCP_FRAME, arm_instance)
-    held = HeldObjects(
-        grasp_body=int(tcp.body().index()),
-        p_BG=tuple(float(v) for v in tcp.GetFixedPoseInBodyFrame().translation()),
-        candidates=free_body_labels(plant, scene_graph, (base_instance, arm_instance)),
+    cloud_system, intrinsics, X_BC = add_point_cloud_system(
+        builder,
+        plant,
+        scene_graph,
+        sampled,
+        depth_camera,
+        (base_instance, arm_instance),
+        plant.GetFrameByName(TCP_FRAME, arm_instance),
     )
-    cloud_system = builder.AddNamedSystem(
-        "point_cloud", PointCloudSystem(intrinsics, X_BC, robot_labels, held)
-    )
-    builder.Connect(plant.get_body_poses_output_port(), cloud_system.GetInputPort("body_poses"))
-    for src, dst in (
-        ("depth_image_32f", "depth_image"),
-        ("color_image", "color_image"),
-        ("label_image", "label_image"),
-        ("body_pose_in_world", "camera_body_pose"),
-    ):
-        builder.Connect(sampled.GetOutputPort(src), cloud_system.GetInputPort(dst))
 
     visualizer = None
     if meshcat is not None:

@@ -10,6 +10,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageLabel16I, ImageRgba8U
 
 from n2m_drake.perception.camera import CameraIntrinsics
+from n2m_drake.perception.cameras import free_body_labels, robot_render_labels
 from n2m_drake.perception.cloud import PointCloudXYZRGB, depth_rgb_to_cloud_W
 from n2m_drake.perception.held import HeldObjects
 
@@ -109,3 +110,32 @@ class PointCloudSystem(LeafSystem):
             self.masked_labels(body_poses),
         )
         output.set_value(cloud.to_drake())
+
+
+def add_point_cloud_system(
+    builder, plant, scene_graph, sampled, depth_camera, robot_instances, grasp_frame
+) -> tuple[PointCloudSystem, CameraIntrinsics, RigidTransform]:
+    """Adds the head camera's `PointCloudSystem` to `builder`, fed by the camera's `sampled`
+    images and the plant's body poses: the pixels of `robot_instances` are dropped, and those
+    of any free body held at `grasp_frame` (the TCP). Returns the system, the depth camera's
+    intrinsics and its pose X_BC in the camera body."""
+    intrinsics = CameraIntrinsics.from_drake(depth_camera.core().intrinsics())
+    X_BC = depth_camera.core().sensor_pose_in_camera_body()
+    held = HeldObjects(
+        grasp_body=int(grasp_frame.body().index()),
+        p_BG=tuple(float(v) for v in grasp_frame.GetFixedPoseInBodyFrame().translation()),
+        candidates=free_body_labels(plant, scene_graph, robot_instances),
+    )
+    labels = robot_render_labels(plant, scene_graph, robot_instances)
+    cloud_system = builder.AddNamedSystem(
+        "point_cloud", PointCloudSystem(intrinsics, X_BC, labels, held)
+    )
+    builder.Connect(plant.get_body_poses_output_port(), cloud_system.GetInputPort("body_poses"))
+    for src, dst in (
+        ("depth_image_32f", "depth_image"),
+        ("color_image", "color_image"),
+        ("label_image", "label_image"),
+        ("body_pose_in_world", "camera_body_pose"),
+    ):
+        builder.Connect(sampled.GetOutputPort(src), cloud_system.GetInputPort(dst))
+    return cloud_system, intrinsics, X_BC
