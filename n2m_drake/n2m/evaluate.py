@@ -25,9 +25,10 @@ Reported:
   scene is captured 0.3 m to either side of each navigation pose (the capture-pose leak
   check: a model that reads where the cloud was taken from moves with it; sides the robot
   cannot stand at or does not see the target from are left out);
-  ``capture_shift_prediction_m_median_ci95``: a seeded bootstrap 95 % interval of that median
-  (``capture_shift_prediction_m``, ``_along_offset_m``, ``_sigma_m``: every pair's move, its
-  signed part along the offset and the first prediction's σ, in the same order);
+  ``capture_shift_prediction_m_median_ci95``: a seeded bootstrap 95 % interval of that median,
+  resampling held-out rollouts (their pairs share a scene) (``capture_shift_prediction_m``,
+  ``_along_offset_m``, ``_sigma_m``, ``_rollout``: every pair's move, its signed part along
+  the offset, the unshifted prediction's σ and the rollout, in the same order);
   ``capture_shift_along_offset_m_mean``: the signed part of those moves along the capture
   offset (a model that follows the capture gives up to +0.3 m, none ≈ 0), and
   ``capture_shift_in_sigmas_median``: each move in units of the first prediction's position
@@ -149,15 +150,22 @@ def _move_in_spread(move_W: np.ndarray, covariance_W: np.ndarray) -> tuple[float
     return mahalanobis, float(abs(move_W @ V[:, 0]))
 
 
-def median_ci95(values, resamples: int = 2000, seed: int = 0) -> list[float] | None:
+def median_ci95(values, groups=None, resamples: int = 2000, seed: int = 0) -> list[float] | None:
     """A seeded percentile-bootstrap 95 % interval of the median of `values` (None when
-    empty): with ~30 capture-shift pairs a median of 0.033 m may or may not be under 0.03
-    (one navigation pose per rollout, before the check ran at every one of them)."""
+    empty). With `groups` (one id per value), whole groups are resampled: the capture-shift
+    pairs of one rollout share its scene and are not independent, so resampling pairs alone
+    would give too narrow an interval."""
     values = np.asarray(values, dtype=np.float64)
     if len(values) == 0:
         return None
     rng = np.random.default_rng(seed)
-    medians = np.median(rng.choice(values, (resamples, len(values)), replace=True), axis=1)
+    if groups is None:
+        medians = np.median(rng.choice(values, (resamples, len(values)), replace=True), axis=1)
+    else:
+        groups = np.asarray(groups)
+        members = [values[groups == g] for g in np.unique(groups)]
+        picks = rng.integers(len(members), size=(resamples, len(members)))
+        medians = np.array([np.median(np.concatenate([members[i] for i in row])) for row in picks])
     return [float(v) for v in np.percentile(medians, [2.5, 97.5])]
 
 
@@ -237,7 +245,7 @@ def evaluate(
             f"validation split: {sorted(held_out) or 'none'}){hint}"
         )
     task = make_task(manifest["task"])
-    rows, shifts, follows, sigmas, shift_spreads = [], [], [], [], []
+    rows, shifts, follows, sigmas, shift_spreads, shift_rollouts = [], [], [], [], [], []
     for rollout in loaded_successes:
         if rollout.index not in held_out:
             continue
@@ -302,6 +310,7 @@ def evaluate(
                 shift_spreads.append(shift["spread"])
                 follows.append(shift["along_offset_m"])
                 sigmas.append(row["mode_sigma_m"])
+                shift_rollouts.append(rollout.index)
 
     def med(key):
         return float(statistics.median(row[key] for row in rows))
@@ -321,12 +330,13 @@ def evaluate(
         "render_gap_deg_median": med("render_gap_deg"),
         "capture_shift_m": SHIFT_M,
         "capture_shift_prediction_m_median": float(np.median(shifts)) if shifts else None,
-        "capture_shift_prediction_m_median_ci95": median_ci95(shifts),
+        "capture_shift_prediction_m_median_ci95": median_ci95(shifts, shift_rollouts),
         "capture_shift_pairs": len(shifts),
         "capture_shift_at": "every navigation pose",  # before: the first of each rollout
         "capture_shift_prediction_m": [float(v) for v in shifts],
         "capture_shift_along_offset_m": [float(v) for v in follows],
         "capture_shift_sigma_m": [float(v) for v in sigmas],
+        "capture_shift_rollout": [int(v) for v in shift_rollouts],
         "capture_shift_along_offset_m_mean": float(np.mean(follows)) if follows else None,
         "capture_shift_in_sigmas_median": (
             float(np.median(np.divide(shifts, sigmas))) if shifts else None

@@ -215,3 +215,12 @@ def test_median_ci95_brackets_the_median_and_is_seeded():
     assert median_ci95(values) == [lo, hi]  # the same seed, the same interval
     assert median_ci95([]) is None
     assert median_ci95([0.02] * 5) == [0.02, 0.02]
+    # Resampling whole groups: pairs that share a scene are not independent, so the interval
+    # of 29 values in 3 tight groups is wider than if they were 29 draws.
+    groups = np.repeat([0, 1, 2], [10, 10, 9])
+    clustered = np.array([0.01, 0.03, 0.06])[groups] + rng.normal(0, 1e-3, 29)
+    lo_g, hi_g = median_ci95(clustered, groups)
+    lo_i, hi_i = median_ci95(clustered)
+    assert lo_g <= float(np.median(clustered)) <= hi_g
+    assert hi_g - lo_g > 2 * (hi_i - lo_i)
+    assert median_ci95(clustered, groups) == [lo_g, hi_g]
