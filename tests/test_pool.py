@@ -58,14 +58,8 @@ def test_worker_processes_are_replaced_every_few_tasks(workers):
     choice), so no process runs more than that."""
     tasks = iter(range(7))
     seen: dict[int, int] = {}
-    asked = []
-
-    def next_task(in_flight):
-        asked.append(in_flight)
-        return next(tasks, None)
-
-    run_pool(_pid_of, next_task, lambda t, r: seen.update([r]), workers=workers,
-             max_tasks_per_worker=2)  # fmt: skip
+    run_pool(_pid_of, lambda _: next(tasks, None), lambda t, r: seen.update([r]),
+             workers=workers, max_tasks_per_worker=2)  # fmt: skip
     assert sorted(seen) == list(range(7))
     pids = list(seen.values())
     assert os.getpid() not in pids
