@@ -77,6 +77,17 @@ def test_aggregation_over_seeds_of_hand_made_runs():
     assert "| reachability (reference) | — | 0.50 | 10 | | | |" in lines
 
 
+def test_a_run_the_time_budget_cut_is_counted_in_the_table():
+    assert study.budget_cut({"epochs_done": 12, "requested_epochs": 25}) is True
+    assert study.budget_cut({"epochs_done": 25, "requested_epochs": 25}) is False
+    assert study.budget_cut({"epochs_done": 25}) is None  # metrics from before the record
+    rows = [_row("5", 0, 0.2) | {"budget_cut": True}, _row("5", 1, 0.4) | {"budget_cut": False}]
+    agg = study.aggregate("data_efficiency", rows, None)
+    assert agg["values"]["5"]["budget_cut"] == 1
+    lines = study.table({"aggregate": agg, "factor": "successful rollouts"})
+    assert "| 5 | 2 (1 cut by the time budget) | 0.30 ± 0.14 | 20 | 20 | 30.0 | -1.00 |" in lines
+
+
 def test_the_table_keeps_the_run_order_after_a_json_round_trip():
     rows = [_row("5", 0, 0.2), _row("10", 0, 0.9), _row("70", 0, 1.0)]
     agg = study.aggregate("data_efficiency", rows, None)

@@ -46,10 +46,12 @@ flags are stored beside its checkpoint (``<variant>.study.json``), and a rerun w
 (other ``--train_args``, ``--quick`` or not) into the same ``--output_dir`` is refused rather
 than mixed. A training that fails, or runs past twice its time budget + 15 min, is recorded
 (``train_error``, the log's last line) and retried from scratch by the next run; a variant whose
-evaluation fails is recorded (``eval_error``); the study goes on. ``results.json`` (atomic) is
-rewritten after every variant; ``table.md`` and ``success.png`` (success per value, mean ± std
-over seeds, Oracle and Reachability as lines) at the end. ``--quick``: the first two values,
-one seed, a training of a few steps and one trial each (CI).
+evaluation fails is recorded (``eval_error``); the study goes on. A training that its own
+``--max_minutes`` stopped short of the epochs it asked for (a busy machine) is kept and
+counted in the table ("cut by the time budget"): its figure is not the planned run's.
+``results.json`` (atomic) is rewritten after every variant; ``table.md`` and ``success.png``
+(success per value, mean ± std over seeds, Oracle and Reachability as lines) at the end.
+``--quick``: the first two values, one seed, a training of a few steps and one trial each (CI).
 """
 
 from __future__ import annotations
@@ -263,6 +265,16 @@ def train_variant(variant: Variant, args, out_dir: Path) -> dict:
     return metrics
 
 
+def budget_cut(metrics: dict) -> bool | None:
+    """Whether the time budget (``--max_minutes``) stopped the variant's training before the
+    epochs it asked for (its result then depends on the machine's load); None when its metrics
+    predate the record (``requested_epochs``)."""
+    requested = metrics.get("requested_epochs")
+    if requested is None:
+        return None
+    return metrics.get("epochs_done", 0) < requested
+
+
 def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
     """Per value: the closed-loop success rate of each seed's run, mean ± std over seeds, the
     training epochs / minutes / best validation NLL means; the baselines' rates."""
@@ -281,6 +293,7 @@ def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
             "train_errors": sum("train_error" in r for r in group),
             "trials": sum(r["trials"] for r in done),
             "eval_errors": sum("eval_error" in r for r in group),
+            "budget_cut": sum(bool(r.get("budget_cut")) for r in done),
             "epochs_mean": mean_std([r["epochs"] for r in done if r["epochs"] is not None])[0],
             "train_minutes_mean": mean_std([r["train_minutes"] for r in done])[0],
             "best_val_nll_mean": mean_std(
@@ -315,6 +328,7 @@ def _evaluate(variant: Variant, metrics: dict, args, policy: str, trials: int, c
         "successes": summary["successes"],
         "trials": summary["trials"],
         "epochs": metrics.get("epochs_done"),
+        "budget_cut": budget_cut(metrics),
         "train_minutes": metrics.get("train_seconds", 0.0) / 60,
         "best_val_nll": metrics.get("best_val_nll"),
         "train_rollouts": len(metrics.get("train_rollouts", [])),

@@ -35,6 +35,8 @@ def table(result: dict) -> list[str]:
             cell = f"{v['success_mean']:.2f}{spread}"
         failed = v["train_errors"] + v.get("eval_errors", 0)
         errors = f" ({failed} failed)" if failed else ""
+        if v.get("budget_cut"):
+            errors += f" ({v['budget_cut']} cut by the time budget)"
         nll = "—" if v["best_val_nll_mean"] is None else f"{v['best_val_nll_mean']:.2f}"
         ep = "—" if v["epochs_mean"] is None else f"{v['epochs_mean']:.0f}"
         minutes = "—" if v["train_minutes_mean"] is None else f"{v['train_minutes_mean']:.1f}"

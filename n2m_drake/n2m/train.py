@@ -112,8 +112,11 @@ def _check_task(config: RunConfig) -> None:
 
 
 def load_pretrained_encoder(model: N2MNet, path: str) -> None:
-    """Copy encoder weights saved by `n2m.pretrain` into `model` (configs must match)."""
+    """Copy encoder weights saved by `n2m.pretrain` into `model` (configs must match, except
+    the number of FPS centres, which no weight depends on: a token's weights are shared)."""
     state, encoder_cfg = load_pretrained(path)
+    if hasattr(encoder_cfg, "num_groups") and hasattr(model.encoder.config, "num_groups"):
+        encoder_cfg = dataclasses.replace(encoder_cfg, num_groups=model.encoder.config.num_groups)
     if encoder_cfg != model.encoder.config:
         raise ValueError(
             f"{path}: pretrained encoder config {encoder_cfg} differs from the model's "
@@ -173,6 +176,7 @@ def _train(config, run_dir, progress, resume, stop_after_epochs, cache_dir) -> d
     planned_epochs = config.epochs
     if config.steps is not None:
         planned_epochs = -(-config.steps // steps_per_epoch)  # whole epochs reaching them
+    requested_epochs = planned_epochs  # before the time budget shortens the plan, if it does
     history: list[dict[str, Any]] = []
     best_nll = math.inf
     step = 0
@@ -275,7 +279,9 @@ def _train(config, run_dir, progress, resume, stop_after_epochs, cache_dir) -> d
             best_extra = {k: v for k, v in extra.items() if k != "optimizer"}
             save_checkpoint(run_dir / CHECKPOINT_BEST, model, config.model, best_extra)
         save_checkpoint(run_dir / CHECKPOINT_LAST, model, config.model, extra)
-        metrics = _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds)
+        metrics = _metrics(
+            history, planned_epochs, requested_epochs, train_seconds, best_nll, train_ds, val_ds
+        )
         write_json(run_dir / METRICS, metrics)
         print(
             f"epoch {epoch}: loss {record['train_loss']:.3f} val_nll {val['val_nll']:.3f} "
@@ -289,14 +295,22 @@ def _train(config, run_dir, progress, resume, stop_after_epochs, cache_dir) -> d
         if budget_s is not None and train_seconds >= budget_s and epoch < planned_epochs:
             print("n2m.train: time budget spent, stopping", flush=True)
             break
-    return _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds)
+    return _metrics(
+        history, planned_epochs, requested_epochs, train_seconds, best_nll, train_ds, val_ds
+    )
 
 
-def _metrics(history, planned_epochs, train_seconds, best_nll, train_ds, val_ds) -> dict:
+def _metrics(
+    history, planned_epochs, requested_epochs, train_seconds, best_nll, train_ds, val_ds
+) -> dict:
     return {
         "history": history,
         "epochs_done": len(history),
         "planned_epochs": planned_epochs,
+        # The epochs --epochs / --steps asked for: more than epochs_done when the time budget
+        # cut the run (its plan shortened after the first epoch, or its hard stop), which
+        # makes the result depend on the machine's load; `experiments.study` reports it.
+        "requested_epochs": requested_epochs,
         "train_seconds": train_seconds,
         "best_val_nll": best_nll if math.isfinite(best_nll) else None,
         "train_rollouts": train_ds.rollout_indices,

@@ -10,6 +10,7 @@ from typing import Any
 
 from n2m_drake.cli import (
     DefaultsHelpFormatter,
+    UserError,
     nonneg_float,
     nonneg_int,
     positive_float,
@@ -143,6 +144,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--output_dir", default="outputs/n2m_train", help="root of run dirs")
     parser.add_argument("--encoder", default="point_bert", choices=sorted(ENCODER_REGISTRY))
     parser.add_argument("--num_components", type=positive_int, help="K (default: the task's modes)")
+    parser.add_argument(
+        "--num_groups", type=positive_int, default=None,
+        help="Point-BERT tokens (FPS centres; default 64): more tokens steady the prediction "
+        "against which centres FPS picks, at a forward-time cost",
+    )  # fmt: skip
     parser.add_argument("--epochs", type=positive_int, default=DEFAULT_EPOCHS)
     parser.add_argument(
         "--steps", type=positive_int, default=None,
@@ -247,13 +253,23 @@ def budget_minutes(max_minutes: float | None) -> float | None:
     return max_minutes if max_minutes > 0 else None
 
 
+def _encoder_from_args(args: argparse.Namespace):
+    """The ``--encoder`` config with ``--num_groups`` (an encoder without tokens: an error)."""
+    if args.num_groups is None:
+        return encoder_config(args.encoder)
+    default = encoder_config(args.encoder)
+    if not hasattr(default, "num_groups"):
+        raise UserError(f"--num_groups applies to point_bert, not to --encoder {args.encoder}")
+    return encoder_config(args.encoder, num_groups=args.num_groups)
+
+
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     k = args.num_components or default_num_components(args.task)
     debug = DEBUG if args.debug else {}
     return RunConfig(
         task=args.task,
         data=str(args.data),
-        model=ModelConfig(encoder=encoder_config(args.encoder), head=GMMHeadConfig(k)),
+        model=ModelConfig(encoder=_encoder_from_args(args), head=GMMHeadConfig(k)),
         loss=LossConfig(view_consistency=args.view_consistency),
         optim=TrainConfig(lr=args.lr, warmup_steps=2 if args.debug else 50),
         augment=AugmentConfig(

@@ -1,5 +1,6 @@
 """The N2M training CLI and Point-MAE pretraining, on synthetic rollouts (no Drake)."""
 
+import dataclasses
 import json
 import math
 
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from n2m_drake.cli import UserError
 from n2m_drake.cpu import native_bf16
 from n2m_drake.n2m import pretrain as pretrain_module
 from n2m_drake.n2m import train as train_module
@@ -14,7 +16,7 @@ from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.encoders import PointNetConfig, encoder_config
 from n2m_drake.n2m.fitting import TrainConfig
 from n2m_drake.n2m.gmm import GMMHeadConfig
-from n2m_drake.n2m.model import ModelConfig, load_checkpoint
+from n2m_drake.n2m.model import ModelConfig, build_model, load_checkpoint
 
 SMALL = ModelConfig(
     encoder=PointNetConfig(num_points=256, dims=(32, 64)), head=GMMHeadConfig(hidden_dims=(64,))
@@ -195,6 +197,19 @@ def test_pretraining_lowers_reconstruction_and_feeds_training(
     monkeypatch.undo()
     for k, v in state.items():
         torch.testing.assert_close(seen[k], v)
+    # No weight depends on the number of tokens: other FPS centre counts load the same weights.
+    more_tokens = dataclasses.replace(
+        model_cfg, encoder=dataclasses.replace(encoder, num_groups=24)
+    )
+    model = build_model(more_tokens)
+    train_module.load_pretrained_encoder(model, str(run / "encoder.pt"))
+    for k, v in state.items():
+        torch.testing.assert_close(model.encoder.state_dict()[k], v)
+    other = dataclasses.replace(encoder, group_size=8)  # still the same weights' shapes: refused
+    with pytest.raises(ValueError, match="pretrained encoder config"):
+        train_module.load_pretrained_encoder(
+            build_model(dataclasses.replace(model_cfg, encoder=other)), str(run / "encoder.pt")
+        )
     bad = small_config(tmp_path / "data", pretrained=str(run / "encoder.pt"))  # pointnet model
     with pytest.raises(ValueError, match="pretrained encoder config"):
         train_module.train(bad, out, progress=False)
@@ -269,5 +284,31 @@ def test_a_step_budget_plans_the_epochs_that_reach_it(tmp_path, rollout_factory)
         small_config(tmp_path / "data", epochs=50, steps=9), run, progress=False
     )
     assert (metrics["planned_epochs"], metrics["epochs_done"]) == (3, 3)
+    assert metrics["requested_epochs"] == 3
     args = train_module.parse_args(["--task", "pick", "--data", "d", "--steps", "700"])
     assert train_module.config_from_args(args).steps == 700
+
+
+def test_a_run_its_time_budget_cuts_records_the_epochs_it_asked_for(tmp_path, rollout_factory):
+    """A budget smaller than one epoch shortens the plan to 1 epoch after the first: the
+    metrics keep the 3 asked for, so a study can tell the run was cut (load-dependent)."""
+    rollout_factory(tmp_path / "data", 4)
+    run = tmp_path / "o" / "d" / "cut"
+    run.mkdir(parents=True)
+    metrics = train_module.train(
+        small_config(tmp_path / "data", epochs=3, max_minutes=1e-6), run, progress=False
+    )
+    assert (metrics["epochs_done"], metrics["planned_epochs"]) == (1, 1)
+    assert metrics["requested_epochs"] == 3
+
+
+def test_num_groups_sets_the_point_bert_tokens_only():
+    base = ["--task", "pick", "--data", "d"]
+    config = train_module.config_from_args(train_module.parse_args([*base, "--num_groups", "128"]))
+    assert config.model.encoder.num_groups == 128
+    assert (
+        train_module.config_from_args(train_module.parse_args(base)).model.encoder.num_groups == 64
+    )
+    args = train_module.parse_args([*base, "--encoder", "pointnet", "--num_groups", "128"])
+    with pytest.raises(UserError, match="--num_groups applies to point_bert"):
+        train_module.config_from_args(args)
