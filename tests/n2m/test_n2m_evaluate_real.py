@@ -114,7 +114,9 @@ def test_simulator_views_are_the_head_camera_at_the_kept_viewpoints(pick_rollout
     assert item["cloud"].shape == (8192, 6) and np.isfinite(item["cloud"].numpy()).all()
     # A second dataset reads the cache: nothing is captured again.
     monkeypatch.setattr(sim_views, "capture_views", lambda *a, **k: pytest.fail("recaptured"))
-    again = N2MDataset(pick_rollouts, split="all", config=config, cache_dir=cache)
+    again = N2MDataset(  # in this process, where the patch would catch a capture
+        pick_rollouts, split="all", config=config, cache_dir=cache, capture_workers=0
+    )
     np.testing.assert_array_equal(again.view_cloud(r, k).xyz, view.xyz)
 
 
@@ -131,7 +133,7 @@ def test_simulator_views_captured_in_parallel_are_the_serial_ones(
             pick_rollouts, split="all", config=config, cache_dir=tmp_path / name,
             capture_workers=workers,
         )
-        for name, workers in (("serial", 1), ("parallel", 2))
+        for name, workers in (("serial", 0), ("parallel", 2))
     )  # fmt: skip
     assert len(serial.rollouts) >= 2 and len(parallel) == len(serial)
     for r, views in enumerate(serial.views):
@@ -142,7 +144,10 @@ def test_simulator_views_captured_in_parallel_are_the_serial_ones(
     # With 4 candidates some rollout keeps no viewpoint: its (empty) entry is read, too.
     assert min(len(v.poses_WB) for v in serial.views) == 0
     monkeypatch.setattr(sim_views, "capture_views", lambda *a, **k: pytest.fail("recaptured"))
-    N2MDataset(pick_rollouts, split="all", config=config, cache_dir=tmp_path / "serial")
+    N2MDataset(
+        pick_rollouts, split="all", config=config, cache_dir=tmp_path / "serial",
+        capture_workers=0,
+    )  # fmt: skip
 
 
 def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_rollouts, tmp_path):

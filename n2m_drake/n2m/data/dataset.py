@@ -13,7 +13,8 @@ the same index gives the same sample until `set_epoch` changes the epoch. With
 "label" is the pose the policy failed from, so they are not N2M training data, but their scene
 clouds are free, unlabelled data for self-supervised pretraining (`n2m.pretrain`). With
 ``config.view_source == "simulator"`` a view is the head camera's capture at the viewpoint
-(`sim_views`), captured once per rollout into `cache_dir` by `capture_workers` processes.
+(`sim_views`), captured once per rollout into `cache_dir` by `capture_workers` worker
+processes (0: in this one).
 Items are dicts:
 
 =============  ===========  ===========================================================

@@ -76,11 +76,13 @@ class SimulatorViews:
     def load_or_capture_all(cls, jobs: list[ViewJob], workers: int = 1) -> list[SimulatorViews]:
         """Each job's views: read from its cache entry (keyed by the rollout file, the poses and
         the voxel size), else captured and written atomically (a bad entry is recaptured). The
-        missing entries are captured by `workers` processes (`pool.run_pool`: Ctrl-C keeps
-        every finished entry), so a first run over 100 rollouts × ~135 viewpoints (~70 ms a
-        capture) takes minutes, not a quarter hour."""
+        missing entries are captured by `workers` recycled processes (`pool.run_pool`: Ctrl-C
+        keeps every finished entry), so a first run over 100 rollouts × ~135 viewpoints (~70 ms
+        a capture) takes minutes, not a quarter hour, and the stations the captures build
+        (which Drake 1.51 never frees, ~28 MB each) go with their worker. ``workers=0``
+        captures in this process (a debugger)."""
         missing = [job for job in jobs if _load(job) is None]
-        if missing and workers > 1:
+        if missing:
             queue = iter(missing)
             run_pool(
                 _capture_entry, lambda _: next(queue, None), lambda job, _: None, workers=workers
