@@ -166,6 +166,13 @@ def add_vary_arguments(parser, between: str) -> None:
 VARY = ("layout", "appearance")
 
 
+def trial_appearance(seed: int) -> str:
+    """Scenario overrides that give a trial its own furniture colours, drawn from its seed (the
+    layout stays the trial's own): demonstrations and policy evaluations in varied colours,
+    for a policy that must find the task's objects whatever the furniture's colour."""
+    return f"{{appearance_seed: {int(seed)}}}"
+
+
 def scene_overrides(vary: str, scene: int | None, layout_seed: int | None = None) -> str | None:
     """Scenario overrides (YAML text for `Task.scenario`) of scene `scene` of a group that
     varies `vary`: ``layout`` — the layout of seed `scene` (None: the trial's own seed, no

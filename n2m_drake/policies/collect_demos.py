@@ -11,7 +11,8 @@ execution noise) and starts at reference pose ``i mod K`` offset uniformly by
 ±``--yaw_noise_deg``; all three default to the task's own spread (`Task.demo_spread`, e.g.
 pick ±8 cm / ±12 cm / ±10°: design §4, RoboCasa-like jitter, justified in each task
 module). The executed actions carry ``--action_noise_m`` of Gaussian noise per step while
-the recorded labels stay clean. Every episode (success or not) is
+the recorded labels stay clean. ``--random_appearance`` gives every episode furniture colours
+drawn from its seed. Every episode (success or not) is
 written atomically with its manifest entry, so a killed run resumes where it
 stopped (``--num`` counts episodes, not successes). See
 ``n2m_drake/policies/demos.py`` for the format.
@@ -37,6 +38,7 @@ from n2m_drake.cli import (
 from n2m_drake.policies.demos import DemoWriter
 from n2m_drake.policies.rollout import StartPose
 from n2m_drake.policies.trials import PolicySpec, TrialSpec, run_trials
+from n2m_drake.scene import trial_appearance
 from n2m_drake.tasks import make_task, task_names
 
 START_STREAM = 11
@@ -64,8 +66,10 @@ def demo_trials(
     lateral_noise_m: float,
     yaw_noise_deg: float,
     action_noise_m: float,
+    random_appearance: bool = False,
 ) -> list[TrialSpec]:
-    """The (deterministic) trial specs of demo episodes ``indices``."""
+    """The (deterministic) trial specs of demo episodes ``indices`` (with `random_appearance`,
+    each in furniture colours of its own seed: `scene.trial_appearance`)."""
     task = make_task(task_name)
     trials = []
     for i in indices:
@@ -82,6 +86,7 @@ def demo_trials(
                 seed=seed,
                 record=True,
                 action_noise_m=action_noise_m,
+                overrides=trial_appearance(seed) if random_appearance else None,
             )
         )
     return trials
@@ -105,6 +110,11 @@ def main(argv=None) -> int:
             f"--{name}_noise_{unit}", type=float, help="start spread ± (default: the task's)"
         )
     parser.add_argument("--action_noise_m", type=float, default=0.005)
+    parser.add_argument(
+        "--random_appearance", action="store_true",
+        help="every episode in furniture colours of its own seed (a policy trained on them "
+        "finds the objects in recoloured scenes: the appearance generalization group)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.output_dir)
     spread = start_spread(args.task, args.depth_noise_m, args.lateral_noise_m, args.yaw_noise_deg)
@@ -113,6 +123,8 @@ def main(argv=None) -> int:
         "base_seed": args.seed,
         **spread,
         "action_noise_m": args.action_noise_m,
+        # Only when set, so directories recorded before the flag existed still resume.
+        **({"random_appearance": True} if args.random_appearance else {}),
     }
     writer = DemoWriter(args.output_dir, args.task, metadata={"collect": params})
     if writer.manifest["metadata"].get("collect", params) != params:

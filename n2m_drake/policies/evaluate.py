@@ -46,6 +46,7 @@ from n2m_drake.policies.trials import (
     wilson_interval,
 )
 from n2m_drake.runs import make_run_dir, write_json
+from n2m_drake.scene import trial_appearance
 from n2m_drake.tasks import make_task, task_names
 from n2m_drake.tasks.regions import REGIONS
 
@@ -80,16 +81,27 @@ def grid_offsets(half_m: float, step_m: float, yaw_offsets_deg=(0.0,)) -> list[t
 
 
 def make_trials(
-    task_name: str, poses: str, trials: int, seed: int, face_target: bool = True, **grid
+    task_name: str,
+    poses: str,
+    trials: int,
+    seed: int,
+    face_target: bool = True,
+    random_appearance: bool = False,
+    **grid,
 ) -> list[TrialSpec]:
     """Trial specs; grid cells face the target (``face_target``) or keep the reference
-    pose's heading (tasks whose reference does not look straight at the target)."""
+    pose's heading (tasks whose reference does not look straight at the target); with
+    `random_appearance` each trial's furniture has colours of its own seed."""
     task = make_task(task_name)
     specs = []
 
     def add(start):
         i = len(specs)
-        specs.append(TrialSpec(index=i, task=task_name, start=start, seed=seed * 1_000_000 + i))
+        trial_seed = seed * 1_000_000 + i
+        overrides = trial_appearance(trial_seed) if random_appearance else None
+        specs.append(
+            TrialSpec(index=i, task=task_name, start=start, seed=trial_seed, overrides=overrides)
+        )
 
     if poses == "reference":
         for i in range(trials):
@@ -166,6 +178,10 @@ def main(argv=None) -> int:
     parser.add_argument("--grid_step_m", type=positive_float, default=0.1)
     parser.add_argument("--output_dir", type=Path, default=Path("outputs"))
     parser.add_argument("--copy_to", type=Path, default=None, help="also write metrics here")
+    parser.add_argument(
+        "--random_appearance", action="store_true",
+        help="every trial in furniture colours of its own seed (policies.collect_demos)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     check_output_dir(args.output_dir)
     if args.copy_to is not None:
@@ -176,6 +192,7 @@ def main(argv=None) -> int:
         args.poses,
         args.trials,
         args.seed,
+        random_appearance=args.random_appearance,
         half_m=args.grid_half_m,
         step_m=args.grid_step_m,
     )
@@ -183,6 +200,7 @@ def main(argv=None) -> int:
     metrics.update(
         poses=args.poses,
         seed=args.seed,
+        random_appearance=args.random_appearance,
         command="python -m n2m_drake.policies.evaluate " + " ".join(argv or sys.argv[1:]),
     )
     run_dir = make_run_dir(args.output_dir, args.task, f"eval-{spec.label()}", args.seed)

@@ -40,6 +40,7 @@ class TrialSpec:
     seed: int
     record: bool = False
     action_noise_m: float = 0.0
+    overrides: str | None = None  # scenario overrides (YAML), e.g. `scene.trial_appearance`
 
 
 _POLICY_CACHE: dict = {}
@@ -77,6 +78,7 @@ def run_trial(trial: TrialSpec, policy_spec: PolicySpec) -> Outcome:
         trial.seed,
         record=trial.record,
         action_noise_m=trial.action_noise_m,
+        overrides=trial.overrides,
     )
 
 

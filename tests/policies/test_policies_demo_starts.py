@@ -3,7 +3,10 @@
 import numpy as np
 import pytest
 
+from n2m_drake.policies import trials as trials_module
 from n2m_drake.policies.collect_demos import demo_trials, start_spread
+from n2m_drake.policies.evaluate import make_trials
+from n2m_drake.scene import trial_appearance
 from n2m_drake.tasks import make_task, task_names
 
 
@@ -34,3 +37,23 @@ def test_demo_starts_fill_the_spread_and_cycle_references():
     assert [t.start.reference for t in trials[:4]] == [0, 1, 0, 1]
     again = demo_trials("close_drawer", [7], base_seed=0, action_noise_m=0.005, **spread)
     assert again[0].start == trials[7].start and again[0].seed == trials[7].seed
+
+
+def test_random_appearance_gives_each_episode_the_colours_of_its_seed(monkeypatch):
+    spread = start_spread("pick")
+    plain = demo_trials("pick", range(3), base_seed=2, action_noise_m=0.0, **spread)
+    varied = demo_trials(
+        "pick", range(3), base_seed=2, action_noise_m=0.0, random_appearance=True, **spread
+    )
+    assert all(t.overrides is None for t in plain)
+    assert [t.overrides for t in varied] == [trial_appearance(t.seed) for t in varied]
+    assert [t.start for t in varied] == [t.start for t in plain]  # only the colours change
+    scenario = make_task("pick").scenario(varied[1].seed, varied[1].overrides)
+    assert scenario.appearance_seed == varied[1].seed and scenario.appearance
+    evaluated = make_trials("pick", "reference", 2, seed=3, random_appearance=True)
+    assert [t.overrides for t in evaluated] == [trial_appearance(3_000_000 + i) for i in (0, 1)]
+    # The trial runner hands the overrides to the rollout (which builds the scene with them).
+    seen = {}
+    monkeypatch.setattr(trials_module, "rollout", lambda *a, **k: seen.update(k))
+    trials_module.run_trial(varied[0], trials_module.PolicySpec("expert"))
+    assert seen["overrides"] == varied[0].overrides
