@@ -42,6 +42,7 @@ class N2MPredictor:
             num_samples=config.num_samples,
             seed=config.seed,
             num_draws=config.num_draws,
+            point_selection=config.point_selection,
         )
         self.checkpoint = path
         self.inference = N2MInference(loaded.model, inference)

@@ -222,3 +222,49 @@ def test_several_draws_run_as_one_batch_and_average(scene):
     assert result.X_WB == pytest.approx(three.predict(cloud, X_WB).X_WB)  # seeded
     with pytest.raises(ValueError, match="num_draws must be >= 1"):
         N2MInference(model, InferenceConfig(num_points=2048, num_draws=0)).predict(cloud, X_WB)
+
+
+def _surface_cloud(rng, lo, hi, n=6000):
+    """Points on a 1 cm grid over a horizontal patch [lo, hi] at z = 0.5 (world)."""
+    xyz = np.column_stack([rng.uniform(lo[0], hi[0], n), rng.uniform(lo[1], hi[1], n),
+                           np.full(n, 0.5)])  # fmt: skip
+    return PointCloudXYZRGB(xyz, np.full((n, 3), 100, np.uint8))
+
+
+def test_scene_selection_draws_the_same_surface_points_from_another_pose():
+    """Two captures of one surface that overlap: the scene-anchored draw takes the same voxels
+    where both see them (the random draw does not), each voxel an even number of times."""
+    rng = np.random.default_rng(3)
+    whole = _surface_cloud(rng, (1.0, -0.5), (2.0, 0.5), 20000)
+    left = whole.select(np.flatnonzero(whole.xyz[:, 1] < 0.3))  # one view sees y < 0.3,
+    right = whole.select(np.flatnonzero(whole.xyz[:, 1] > -0.3))  # the other y > -0.3
+    model = model_aiming_at([0.0, 0.0, 0.0])
+
+    def drawn_voxels(selection, cloud, X_WB, **kw):
+        config = InferenceConfig(num_points=512, point_selection=selection, **kw)
+        xyz_B = N2MInference(model, config).preprocess(cloud, X_WB)[:, :3]
+        keys = np.floor((xyz_B[:, :2] + X_WB[:2]) / 0.02).astype(int)  # yaw 0: B is W shifted
+        return {tuple(k) for k in keys}
+
+    def shared(selection):  # drawn voxels in the strip both views see, from two base poses
+        a = drawn_voxels(selection, left, np.array([0.0, -0.3, 0.0]))
+        b = drawn_voxels(selection, right, np.array([0.0, 0.3, 0.0]))
+        strip = lambda s: {k for k in s if -14 <= k[1] < 14}  # noqa: E731  y in [-0.28, 0.28)
+        return len(strip(a) & strip(b)) / max(1, len(strip(a) | strip(b)))
+
+    assert shared("scene") > 0.9 and shared("random") < 0.2
+    # Seeded and deterministic; another seed ranks other voxels.
+    X = np.array([0.0, 0.0, 0.0])
+    assert drawn_voxels("scene", whole, X) == drawn_voxels("scene", whole, X)
+    assert drawn_voxels("scene", whole, X) != drawn_voxels("scene", whole, X, seed=1)
+    # Fewer voxels than points: every voxel is taken, each 5 or 6 times (1100 points drawn
+    # from the 20 × 10 voxels of a 0.4 × 0.2 m patch).
+    small = _surface_cloud(rng, (1.0, 0.0), (1.4, 0.2), 5000)
+    config = InferenceConfig(num_points=1100, point_selection="scene", outlier_min_neighbors=0)
+    xyz = N2MInference(model, config).preprocess(small, np.zeros(3))[:, :3]
+    _, counts = np.unique(np.round(xyz, 5), axis=0, return_counts=True)
+    assert len(counts) == 200 and np.bincount(counts).tolist() == [0, 0, 0, 0, 0, 100, 100]
+    with pytest.raises(ValueError, match="point_selection"):
+        InferenceConfig(point_selection="hash")
+    with pytest.raises(ValueError, match="set voxel_m"):
+        InferenceConfig(point_selection="scene", voxel_m=None)
