@@ -88,6 +88,17 @@ def test_n2m_table_reports_real_captures_and_labels_rendered_ones(tmp_path):
     # An evaluation from before the check ran at every navigation pose says so.
     old = {k: v for k, v in real.items() if k != "capture_shift_at"}
     assert "(first pose of each rollout only)" in n2m_tables._capture_median(old)
+    # A two-mode task's switches to the other mode are told apart from following the capture.
+    switched = {**real, "capture_shift_along_offset_m_mean": 0.05,
+                "capture_shift_in_sigmas_median": 0.3, "mode_sigma_m_median": 0.1,
+                "capture_shift_mode_switch_fraction": 0.07,
+                "capture_shift_along_offset_m_mean_same_mode": 0.015}  # fmt: skip
+    assert "(along +0.050 m, +0.015 m without the 7% that switched mode;" in (
+        n2m_tables._capture_cell(switched)
+    )
+    assert "switched" not in n2m_tables._capture_cell(
+        {**switched, "capture_shift_mode_switch_fraction": 0.0}
+    )
     drop = next(line for line in lines if line.startswith("| drop |"))
     rendered_header = next(i for i, line in enumerate(lines) if "re-rendered views" in line)
     assert lines.index(drop) > rendered_header > lines.index(pick)

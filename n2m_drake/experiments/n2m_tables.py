@@ -70,8 +70,14 @@ def _capture_cell(e: dict) -> str:
     along the offset and the median move in units of the prediction's own spread σ."""
     cell = _capture_median(e)
     if e.get("capture_shift_along_offset_m_mean") is not None:
+        along = f"along {e['capture_shift_along_offset_m_mean']:+.3f} m"
+        if e.get("capture_shift_mode_switch_fraction"):  # a two-mode task turned to the other
+            along += (
+                f", {e['capture_shift_along_offset_m_mean_same_mode']:+.3f} m without the "
+                f"{e['capture_shift_mode_switch_fraction']:.0%} that switched mode"
+            )
         cell += (
-            f" (along {e['capture_shift_along_offset_m_mean']:+.3f} m; "
+            f" ({along}; "
             f"{e['capture_shift_in_sigmas_median']:.2f} σ, σ {e['mode_sigma_m_median']:.3f} m)"
         )
     return cell

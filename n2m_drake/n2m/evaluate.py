@@ -30,8 +30,11 @@ Reported:
   ``_along_offset_m``, ``_sigma_m``, ``_rollout``: every pair's move, its signed part along
   the offset, the unshifted prediction's σ and the rollout, in the same order);
   ``capture_shift_along_offset_m_mean``: the signed part of those moves along the capture
-  offset (a model that follows the capture gives up to +0.3 m, none ≈ 0), and
-  ``capture_shift_in_sigmas_median``: each move in units of the first prediction's position
+  offset (a model that follows the capture gives up to +0.3 m, none ≈ 0);
+  ``capture_shift_mode_switch_fraction``: the pairs whose chosen pose changed mode (nearest
+  reference; a two-mode task may turn to the other, an equally good pose, which moves it
+  ~0.6 m but is no leak) and ``_along_offset_m_mean_same_mode`` the signed mean without them;
+  and ``capture_shift_in_sigmas_median``: each move in units of the first prediction's position
   spread (``mode_sigma_m``: √(tr Σ_xy / 2) of the mode nearest the chosen pose); a broad
   preference (a policy that succeeds over a wide region) leaves the mode loosely pinned, and
   its moves are then a small fraction of σ;
@@ -176,17 +179,26 @@ def _gap(a_W: np.ndarray, b_W: np.ndarray) -> tuple[float, float]:
     )
 
 
+def _nearest_reference(reference_W: np.ndarray, X_WB: np.ndarray) -> int:
+    """The mode of a pose: its nearest reference pose (position)."""
+    return int(np.argmin(np.linalg.norm(reference_W[:, :2] - np.asarray(X_WB)[:2], axis=1)))
+
+
 def _label_mode(rollout, reference_W: np.ndarray) -> int:
-    return int(np.argmin(np.linalg.norm(reference_W[:, :2] - rollout.X_WB[:2], axis=1)))
+    return _nearest_reference(reference_W, rollout.X_WB)
 
 
-def _capture_shifts(task, station, context, inference, nav, base, p_WTarget, seed) -> list[dict]:
+def _capture_shifts(
+    task, station, context, inference, nav, base, p_WTarget, seed, reference_W
+) -> list[dict]:
     """The capture-pose check at one navigation pose: the same scene captured `SHIFT_M` to
     either side of `nav` should give (nearly) the same world pose as `base`, the prediction
     from `nav` (a side the robot cannot stand at, or from which the camera does not see the
     target, is left out). Per side: the move (m), measured against `base`'s mode
-    (`_move_in_spread`), and its signed part along the offset (a leak follows it). Leaves the
-    robot at the last side tried (the task state reset as trial `seed`'s, as at `nav`)."""
+    (`_move_in_spread`), its signed part along the offset (a leak follows it) and whether the
+    chosen pose stayed at the same reference's mode (a task with two modes may switch to the
+    other, as good a pose, which is no leak). Leaves the robot at the last side tried (the
+    task state reset as trial `seed`'s, as at `nav`)."""
     base_covariance_W = _mode_covariance_W(base, nav)
     out = []
     for side in (-1.0, 1.0):
@@ -204,6 +216,8 @@ def _capture_shifts(task, station, context, inference, nav, base, p_WTarget, see
                 "move_m": _gap(shifted.X_WB, base.X_WB)[0],
                 "spread": _move_in_spread(move_W, base_covariance_W),
                 "along_offset_m": float(np.dot(move_W, (moved[:2] - nav[:2]) / SHIFT_M)),
+                "same_mode": _nearest_reference(reference_W, shifted.X_WB)
+                == _nearest_reference(reference_W, base.X_WB),
             }
         )
     return out
@@ -250,6 +264,7 @@ def evaluate(
         )
     task = make_task(manifest["task"])
     rows, shifts, follows, sigmas, shift_spreads, shift_rollouts = [], [], [], [], [], []
+    same_modes = []
     for rollout in loaded_successes:
         if rollout.index not in held_out:
             continue
@@ -299,20 +314,19 @@ def evaluate(
                 row["mode_separation_m"] = float(
                     np.linalg.norm(real.means_W[0, :2] - real.means_W[1, :2])
                 )
-            row["chosen_mode"] = int(
-                np.argmin(np.linalg.norm(reference_W[:, :2] - real.X_WB[:2], axis=1))
-            )
+            row["chosen_mode"] = _nearest_reference(reference_W, real.X_WB)
             row["collision_free"] = bool(real.collision_free)
             row.update(_spread(covariance_W))
             row["inference_ms"] = real.timing_ms["total"]
             rows.append(row)
             moves = _capture_shifts(
-                task, station, context, inference, nav, real, p_WTarget, rollout.seed
+                task, station, context, inference, nav, real, p_WTarget, rollout.seed, reference_W
             )
             for shift in moves:
                 shifts.append(shift["move_m"])
                 shift_spreads.append(shift["spread"])
                 follows.append(shift["along_offset_m"])
+                same_modes.append(shift["same_mode"])
                 sigmas.append(row["mode_sigma_m"])
                 shift_rollouts.append(rollout.index)
 
@@ -342,6 +356,13 @@ def evaluate(
         "capture_shift_sigma_m": [float(v) for v in sigmas],
         "capture_shift_rollout": [int(v) for v in shift_rollouts],
         "capture_shift_along_offset_m_mean": float(np.mean(follows)) if follows else None,
+        "capture_shift_same_mode": [bool(v) for v in same_modes],
+        "capture_shift_mode_switch_fraction": (
+            float(1.0 - np.mean(same_modes)) if same_modes else None
+        ),
+        "capture_shift_along_offset_m_mean_same_mode": (
+            float(np.mean(np.asarray(follows)[same_modes])) if any(same_modes) else None
+        ),
         "capture_shift_in_sigmas_median": (
             float(np.median(np.divide(shifts, sigmas))) if shifts else None
         ),

@@ -87,6 +87,8 @@ def test_evaluation_feeds_the_real_capture_at_each_navigation_pose(
     assert summary["capture_shift_pairs"] >= 1
     assert summary["capture_shift_prediction_m_median"] >= 0.0
     assert np.isfinite(summary["capture_shift_along_offset_m_mean"])
+    assert len(summary["capture_shift_same_mode"]) == summary["capture_shift_pairs"]
+    assert summary["capture_shift_mode_switch_fraction"] == 0.0  # pick has one mode
     assert summary["mode_sigma_m_median"] > 0 and summary["capture_shift_in_sigmas_median"] >= 0
 
 
