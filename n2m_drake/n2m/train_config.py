@@ -174,6 +174,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--translation_m", type=float, default=0.3, help="random planar translation radius"
     )
     parser.add_argument(
+        "--num_points", type=positive_int, default=AugmentConfig.num_points,
+        help="points per sample (inference draws as many); with more points than the tokens "
+        "cover (Point-BERT: --num_groups × 32) part of every sample is never seen",
+    )  # fmt: skip
+    parser.add_argument(
         "--crop_radius_m",
         type=positive_float,
         default=None,
@@ -277,6 +282,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             view_source=args.view_source,
             rotation_half_range_deg=args.rotation_deg,
             translation_radius_m=args.translation_m,
+            num_points=args.num_points,
             crop_radius_m=args.crop_radius_m,
             crop_min_height_m=args.crop_min_height_m,
             seed=args.seed,
