@@ -302,7 +302,7 @@ def test_a_run_its_time_budget_cuts_records_the_epochs_it_asked_for(tmp_path, ro
     assert metrics["requested_epochs"] == 3
 
 
-def test_num_groups_sets_the_point_bert_tokens_only():
+def test_num_points_and_num_groups_reach_the_config():
     base = ["--task", "pick", "--data", "d"]
     points = train_module.config_from_args(train_module.parse_args([*base, "--num_points", "2048"]))
     assert points.augment.num_points == 2048  # inference reads it back (for_checkpoint)
