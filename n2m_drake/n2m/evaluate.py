@@ -62,7 +62,7 @@ from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose, se2_inverse
 from n2m_drake.n2m.data.render import RenderParams, SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
-from n2m_drake.n2m.inference import POINT_SELECTIONS, InferenceConfig, N2MInference
+from n2m_drake.n2m.inference import InferenceConfig, N2MInference
 from n2m_drake.n2m.model import load_checkpoint
 from n2m_drake.perception.stitch import wrap_angle
 from n2m_drake.policies.rollout import (
@@ -230,17 +230,13 @@ def evaluate(
     views: int = 10,
     seed: int = 0,
     num_draws: int = 1,
-    point_selection: str = "random",
 ) -> dict:
     """Held-out metrics from real head-camera captures at navigation poses, with the
     re-rendered input at the same poses beside them (see the module docstring)."""
     loaded = load_checkpoint(checkpoint)
     augment = _augment_config(loaded.extra)
     inference = N2MInference(
-        loaded.model,
-        InferenceConfig.for_checkpoint(
-            loaded.extra, num_draws=num_draws, point_selection=point_selection
-        ),
+        loaded.model, InferenceConfig.for_checkpoint(loaded.extra, num_draws=num_draws)
     )
     manifest = read_manifest(data)
     successes = [e for e in manifest["rollouts"] if e["success"] and e.get("file")]
@@ -378,7 +374,6 @@ def evaluate(
         "mode_sigma_minor_m_median": med("mode_sigma_minor_m"),
         "mode_sigma_major_m_median": med("mode_sigma_major_m"),
         "num_draws": num_draws,
-        "point_selection": point_selection,
         "collision_free_fraction": float(np.mean([row["collision_free"] for row in rows])),
         "inference_ms_median": med("inference_ms"),
         "num_successful_rollouts": len(successes),
@@ -414,21 +409,11 @@ def main(argv=None) -> int:
         "--num_draws", type=positive_int, default=1,
         help="point draws per capture, their mixtures averaged (InferenceConfig.num_draws)",
     )  # fmt: skip
-    parser.add_argument(
-        "--point_selection", choices=POINT_SELECTIONS, default="random",
-        help="how the network's points are drawn from the voxels (InferenceConfig)",
-    )  # fmt: skip
     parser.add_argument("--output", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
     check_output_file(args.output)
     result = evaluate(
-        args.checkpoint,
-        args.data,
-        args.rollouts,
-        args.views,
-        args.seed,
-        args.num_draws,
-        args.point_selection,
+        args.checkpoint, args.data, args.rollouts, args.views, args.seed, args.num_draws
     )
     result["summary"]["command"] = "python -m n2m_drake.n2m.evaluate " + " ".join(
         sys.argv[1:] if argv is None else argv

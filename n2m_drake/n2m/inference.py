@@ -6,12 +6,7 @@
    current base frame B (the frame the network was trained in: a sample's frame is a robot
    frame), reduced to one point per 2 cm voxel (the mean of its points), and `num_points`
    voxels are drawn (seeded; with replacement when fewer remain) — the same voxel size and
-   point count as the training samples (`AugmentConfig`). With ``point_selection="scene"``
-   the draw is anchored to the scene instead: voxels are ranked by a seeded hash of their
-   world-anchored key (`perception.filters.key_priority`) and taken in that order, cycling
-   (each voxel once, twice, … in turn) when there are fewer than `num_points`, so two
-   captures of one scene from nearby poses feed the network the same points where they see
-   the same surfaces, each with an even multiplicity; drawn points that are isolated
+   point count as the training samples (`AugmentConfig`); drawn points that are isolated
    (fewer than 2 other drawn voxels in the 3×3×3 block of 8 cm cells around them: all within
    8 cm per axis count, none beyond 16 cm; `perception.filters.grid_inlier_mask`) are
    replaced by redraws among the rest.
@@ -50,21 +45,13 @@ from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
-from n2m_drake.perception.filters import (
-    VoxelGrid,
-    grid_inlier_mask,
-    key_priority,
-    workspace_mask,
-)
+from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask, workspace_mask
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
 
 # Bumped whenever the same checkpoint and input give other poses (results keyed by it, e.g.
 # `experiments.reposition`'s N2M column, are then run again). 2: the head's output layer in
 # fp32 under bf16 autocast; 3: a round of widened draws when no candidate is free.
 INFERENCE_VERSION = 3
-
-# How the network's points are drawn from the voxels (`InferenceConfig.point_selection`).
-POINT_SELECTIONS = ("random", "scene")
 
 
 @dataclass(frozen=True)
@@ -98,9 +85,6 @@ class InferenceConfig:
             2-core kind of machine a second thread saved ≤ 1.5 ms of the batch-1 forward when
             the host was idle and cost 8–10 ms when it was busy (the 2-thread team waits for
             a descheduled thread), so the in-process CLI runs as a trial worker does.
-        point_selection: "random" (a seeded uniform draw of the voxels, as training samples
-            are drawn) or "scene" (voxels ranked by a seeded hash of their world position,
-            multiplicities even: the same scene gives the same points from nearby poses).
     """
 
     voxel_m: float = 0.02
@@ -118,16 +102,8 @@ class InferenceConfig:
     crop_radius_m: float | None = None
     crop_min_height_m: float | None = None
     num_threads: int | None = 1
-    point_selection: str = "random"
 
     def __post_init__(self) -> None:
-        if self.point_selection not in POINT_SELECTIONS:
-            raise ValueError(
-                f"InferenceConfig.point_selection must be one of {POINT_SELECTIONS}, "
-                f"got {self.point_selection!r}"
-            )
-        if self.point_selection == "scene" and not self.voxel_m:
-            raise ValueError("InferenceConfig: point_selection 'scene' ranks voxels: set voxel_m")
         if self.num_threads is not None and self.num_threads < 1:
             raise ValueError(
                 f"InferenceConfig.num_threads must be >= 1 or None, got {self.num_threads}"
@@ -188,11 +164,6 @@ def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
     if k >= n:
         return rng.choice(k, n, replace=False)
     return np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
-
-
-def _cycle(items: np.ndarray, n: int) -> np.ndarray:
-    """The first n of items, items, …: every item once before any twice (n may be 0)."""
-    return np.resize(items, n) if n else items[:0]
 
 
 def _expm_symmetric(S: np.ndarray) -> np.ndarray:
@@ -274,28 +245,18 @@ class N2MInference:
         X_BW = se2_inverse(X_WB)
         points = np.empty((num_draws, c.num_points, 6), dtype=np.float32)
         for k in range(num_draws):
-            drawn = self._draw_points(cloud_W, voxels, rng, k)
+            drawn = self._draw_points(cloud_W, voxels, rng)
             points[k, :, :3] = se2_apply(X_BW, drawn.xyz)
             points[k, :, 3:] = drawn.rgb.astype(np.float32) / 255.0
         return points
 
     def _draw_points(
-        self,
-        cloud_W: PointCloudXYZRGB,
-        voxels: VoxelGrid | None,
-        rng: np.random.Generator,
-        k: int = 0,
+        self, cloud_W: PointCloudXYZRGB, voxels: VoxelGrid | None, rng: np.random.Generator
     ) -> PointCloudXYZRGB:
-        """Draw `k` of `num_points` voxel means (or points, without a voxel filter), with the
+        """One draw of `num_points` voxel means (or points, without a voxel filter), with the
         isolated ones replaced (see `draws`)."""
         c = self.config
-        scene = c.point_selection == "scene"
-        if scene:
-            # The salt differs per draw, so draws of one capture are distinct point sets.
-            order = np.argsort(key_priority(voxels.keys, c.seed * 1_000 + k), kind="stable")
-            pick = _cycle(order, c.num_points)
-            drawn, distinct = voxels.means(pick), voxels.num_voxels
-        elif voxels is not None:
+        if voxels is not None:
             pick = _draw(rng, voxels.num_voxels, c.num_points)
             drawn, distinct = voxels.means(pick), voxels.num_voxels
         else:
@@ -312,10 +273,7 @@ class N2MInference:
                 inlier = by_point[pick]
             if inlier.any() and not inlier.all():
                 rows = np.flatnonzero(inlier)
-                if scene:  # the inliers again in their rank order
-                    refill = _cycle(rows, c.num_points - len(rows))
-                else:
-                    refill = rows[_draw(rng, len(rows), c.num_points - len(rows))]
+                refill = rows[_draw(rng, len(rows), c.num_points - len(rows))]
                 drawn = drawn.select(np.concatenate([rows, refill]))
         return drawn
 

@@ -60,24 +60,6 @@ def _check_voxel_size(voxel_size_m: float) -> None:
         raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m}")
 
 
-def key_priority(keys: np.ndarray, salt: int) -> np.ndarray:
-    """(N,) uint64: a fixed pseudo-random priority of each int64 key (splitmix64 of the key
-    mixed with `salt`). Ranking voxels by the priority of their world-anchored key picks the
-    same voxels of a surface from whichever pose it was captured: a scene-anchored draw."""
-    with np.errstate(over="ignore"):
-        x = np.asarray(keys).astype(np.uint64) ^ _splitmix64(np.uint64(salt & (2**64 - 1)))
-        return _splitmix64(x)
-
-
-def _splitmix64(x):
-    """splitmix64's finaliser (wrapping uint64 arithmetic), elementwise."""
-    with np.errstate(over="ignore"):
-        x = x + np.uint64(0x9E3779B97F4A7C15)
-        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return x ^ (x >> np.uint64(31))
-
-
 class VoxelGrid:
     """The occupied voxels of a (non-empty) cloud, numbered 0 … `num_voxels` − 1 in key order
     (the order `voxel_downsample` emits them), and their mean points on demand.
@@ -102,7 +84,6 @@ class VoxelGrid:
         np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
         self.starts = np.flatnonzero(first)
         self.counts = np.diff(np.append(self.starts, len(keys)))
-        self.keys = sorted_keys[self.starts]  # (num_voxels,) each voxel's `voxel_keys` key
         self._first = first
         self._every_mean: PointCloudXYZRGB | None = None
 

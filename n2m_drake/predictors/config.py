@@ -48,14 +48,12 @@ class N2M:
         seed: seeds the point draw and the sampler.
         num_draws: point draws of the capture run as one batch, their mixtures averaged
             (`n2m.inference.InferenceConfig.num_draws`; 1: the training-time input).
-        point_selection: "random" or "scene" (`n2m.inference.InferenceConfig`).
     """
 
     checkpoint: str = ""
     num_samples: int = 100
     seed: int = 0
     num_draws: int = 1
-    point_selection: str = "random"
 
 
 @dataclass

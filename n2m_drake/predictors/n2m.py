@@ -42,7 +42,6 @@ class N2MPredictor:
             num_samples=config.num_samples,
             seed=config.seed,
             num_draws=config.num_draws,
-            point_selection=config.point_selection,
         )
         self.checkpoint = path
         self.inference = N2MInference(loaded.model, inference)
