@@ -59,12 +59,21 @@ from pathlib import Path
 import numpy as np
 
 from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
-from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose, se2_inverse
+from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.render import RenderParams, SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
 from n2m_drake.n2m.inference import InferenceConfig, N2MInference
 from n2m_drake.n2m.model import load_checkpoint
-from n2m_drake.perception.stitch import wrap_angle
+from n2m_drake.n2m.pose_metrics import (
+    gap,
+    in_task_frame,
+    median_ci95,
+    mode_covariance_W,
+    move_in_spread,
+    nearest_reference,
+    pose_errors,
+    spread,
+)
 from n2m_drake.policies.rollout import (
     build_rollout,
     place_robot,
@@ -74,24 +83,6 @@ from n2m_drake.policies.rollout import (
 from n2m_drake.runs import write_json
 from n2m_drake.tasks import make_task
 from n2m_drake.tasks.regions import offset_pose
-
-
-def task_frame(rollout) -> np.ndarray:
-    """X_WT: the target's position with the reference pose's heading (planar)."""
-    reference = np.asarray(rollout.metadata["X_WB_reference"], dtype=np.float64).reshape(-1, 3)
-    return np.array([rollout.p_WTarget[0], rollout.p_WTarget[1], reference[0, 2]])
-
-
-def in_task_frame(rollout, poses_W: np.ndarray) -> np.ndarray:
-    return se2_compose(se2_inverse(task_frame(rollout)), np.asarray(poses_W, dtype=np.float64))
-
-
-def nearest(poses_T: np.ndarray, successes_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per pose (n, 3): distance (m) to the nearest success (m, 3) and the yaw gap to it (deg)."""
-    d = np.linalg.norm(poses_T[:, None, :2] - successes_T[None, :, :2], axis=-1)
-    j = d.argmin(axis=1)
-    yaw = np.abs(wrap_angle(poses_T[:, 2] - successes_T[j, 2]))
-    return d[np.arange(len(d)), j], np.degrees(yaw)
 
 
 def _augment_config(extra: dict) -> AugmentConfig:
@@ -106,86 +97,8 @@ EVAL_STREAM = 41
 SHIFT_M = 0.3
 
 
-def _pose_errors(rollout, chosen_W, all_success_T, reference_W) -> dict:
-    """Distances of a chosen pose (and of its two references) as in the module docstring."""
-    chosen_T = in_task_frame(rollout, chosen_W[None])
-    label_T = in_task_frame(rollout, rollout.X_WB[None])
-    refs_T = in_task_frame(rollout, reference_W)
-    nearest_ref = int(np.argmin(np.linalg.norm(refs_T[:, :2] - label_T[:, :2], axis=1)))
-    row = {}
-    for name, pose_T in (("n2m", chosen_T), ("reference", refs_T[nearest_ref : nearest_ref + 1])):
-        d, yaw = nearest(pose_T, all_success_T)
-        row[f"{name}_dist_nearest_success_m"] = float(d[0])
-        row[f"{name}_yaw_to_nearest_success_deg"] = float(yaw[0])
-        row[f"{name}_dist_label_m"] = float(np.linalg.norm(pose_T[0, :2] - label_T[0, :2]))
-        row[f"{name}_yaw_to_label_deg"] = float(
-            np.degrees(abs(wrap_angle(pose_T[0, 2] - label_T[0, 2])))
-        )
-    return row
-
-
-def _mode_covariance_W(result, X_WB: np.ndarray) -> np.ndarray:
-    """The world-frame position covariance Σ_xy (2, 2) of the mode nearest the chosen pose
-    (the heaviest unless a lighter mode's footprint was the free one). The mixture lives in
-    the frame of the base pose `X_WB` the cloud was seen from: Σ_W = R Σ_B Rᵀ."""
-    nearest = int(np.argmin(np.linalg.norm(result.means_W[:, :2] - result.X_WB[:2], axis=1)))
-    c, s = np.cos(X_WB[2]), np.sin(X_WB[2])
-    R = np.array([[c, -s], [s, c]])
-    return R @ np.asarray(result.covariances[nearest])[:2, :2] @ R.T
-
-
-def _spread(covariance_W: np.ndarray) -> dict:
-    """σ = √(tr Σ / 2) and the spreads along the preference's narrow and long axes (m)."""
-    minor, major = np.sqrt(np.maximum(np.linalg.eigvalsh(covariance_W), 0.0))
-    return {
-        "mode_sigma_m": float(np.sqrt(0.5 * np.trace(covariance_W))),
-        "mode_sigma_minor_m": float(minor),
-        "mode_sigma_major_m": float(major),
-    }
-
-
-def _move_in_spread(move_W: np.ndarray, covariance_W: np.ndarray) -> tuple[float, float]:
-    """A position move (2,) measured against a mode's Σ_xy: its Mahalanobis length (a move
-    along a long, flat ridge of the preference is short) and its part across the ridge (m,
-    along the narrow axis)."""
-    _, V = np.linalg.eigh(covariance_W)  # ascending: column 0 is the narrow axis
-    mahalanobis = float(np.sqrt(move_W @ np.linalg.solve(covariance_W, move_W)))
-    return mahalanobis, float(abs(move_W @ V[:, 0]))
-
-
-def median_ci95(values, groups=None, resamples: int = 2000, seed: int = 0) -> list[float] | None:
-    """A seeded percentile-bootstrap 95 % interval of the median of `values` (None when
-    empty). With `groups` (one id per value), whole groups are resampled: the capture-shift
-    pairs of one rollout share its scene and are not independent, so resampling pairs alone
-    would give too narrow an interval."""
-    values = np.asarray(values, dtype=np.float64)
-    if len(values) == 0:
-        return None
-    rng = np.random.default_rng(seed)
-    if groups is None:
-        medians = np.median(rng.choice(values, (resamples, len(values)), replace=True), axis=1)
-    else:
-        groups = np.asarray(groups)
-        members = [values[groups == g] for g in np.unique(groups)]
-        picks = rng.integers(len(members), size=(resamples, len(members)))
-        medians = np.array([np.median(np.concatenate([members[i] for i in row])) for row in picks])
-    return [float(v) for v in np.percentile(medians, [2.5, 97.5])]
-
-
-def _gap(a_W: np.ndarray, b_W: np.ndarray) -> tuple[float, float]:
-    """Position (m) and yaw (deg) between two world poses."""
-    return float(np.linalg.norm(a_W[:2] - b_W[:2])), float(
-        np.degrees(abs(wrap_angle(a_W[2] - b_W[2])))
-    )
-
-
-def _nearest_reference(reference_W: np.ndarray, X_WB: np.ndarray) -> int:
-    """The mode of a pose: its nearest reference pose (position)."""
-    return int(np.argmin(np.linalg.norm(reference_W[:, :2] - np.asarray(X_WB)[:2], axis=1)))
-
-
 def _label_mode(rollout, reference_W: np.ndarray) -> int:
-    return _nearest_reference(reference_W, rollout.X_WB)
+    return nearest_reference(reference_W, rollout.X_WB)
 
 
 def _capture_shifts(
@@ -195,11 +108,11 @@ def _capture_shifts(
     either side of `nav` should give (nearly) the same world pose as `base`, the prediction
     from `nav` (a side the robot cannot stand at, or from which the camera does not see the
     target, is left out). Per side: the move (m), measured against `base`'s mode
-    (`_move_in_spread`), its signed part along the offset (a leak follows it) and whether the
+    (`move_in_spread`), its signed part along the offset (a leak follows it) and whether the
     chosen pose stayed at the same reference's mode (a task with two modes may switch to the
     other, as good a pose, which is no leak). Leaves the robot at the last side tried (the
     task state reset as trial `seed`'s, as at `nav`)."""
-    base_covariance_W = _mode_covariance_W(base, nav)
+    base_covariance_W = mode_covariance_W(base, nav)
     out = []
     for side in (-1.0, 1.0):
         moved = offset_pose(nav, 0.0, side * SHIFT_M)
@@ -213,11 +126,11 @@ def _capture_shifts(
         move_W = shifted.X_WB[:2] - base.X_WB[:2]
         out.append(
             {
-                "move_m": _gap(shifted.X_WB, base.X_WB)[0],
-                "spread": _move_in_spread(move_W, base_covariance_W),
+                "move_m": gap(shifted.X_WB, base.X_WB)[0],
+                "spread": move_in_spread(move_W, base_covariance_W),
                 "along_offset_m": float(np.dot(move_W, (moved[:2] - nav[:2]) / SHIFT_M)),
-                "same_mode": _nearest_reference(reference_W, shifted.X_WB)
-                == _nearest_reference(reference_W, base.X_WB),
+                "same_mode": nearest_reference(reference_W, shifted.X_WB)
+                == nearest_reference(reference_W, base.X_WB),
             }
         )
     return out
@@ -289,20 +202,20 @@ def evaluate(
             rendered = inference.predict(rendered_view, nav)
             row = {"rollout": rollout.index, "view": k, "navigation_pose": nav.tolist()}
             row["nll"] = float(real.nll_W(rollout.X_WB[None], nav)[0])
-            row.update(_pose_errors(rollout, real.X_WB, all_success_T, reference_W))
+            row.update(pose_errors(rollout, real.X_WB, all_success_T, reference_W))
             row["rendered_nll"] = float(rendered.nll_W(rollout.X_WB[None], nav)[0])
             row.update(
                 {
                     f"rendered_{key}": value
-                    for key, value in _pose_errors(
+                    for key, value in pose_errors(
                         rollout, rendered.X_WB, all_success_T, reference_W
                     ).items()
                     if key.startswith("n2m_")
                 }
             )
-            row["render_gap_m"], row["render_gap_deg"] = _gap(real.X_WB, rendered.X_WB)
-            covariance_W = _mode_covariance_W(real, nav)
-            row["render_gap_mahalanobis"], row["render_gap_across_m"] = _move_in_spread(
+            row["render_gap_m"], row["render_gap_deg"] = gap(real.X_WB, rendered.X_WB)
+            covariance_W = mode_covariance_W(real, nav)
+            row["render_gap_mahalanobis"], row["render_gap_across_m"] = move_in_spread(
                 rendered.X_WB[:2] - real.X_WB[:2], covariance_W
             )
             row["weights"] = [float(w) for w in real.weights]
@@ -310,9 +223,9 @@ def evaluate(
                 row["mode_separation_m"] = float(
                     np.linalg.norm(real.means_W[0, :2] - real.means_W[1, :2])
                 )
-            row["chosen_mode"] = _nearest_reference(reference_W, real.X_WB)
+            row["chosen_mode"] = nearest_reference(reference_W, real.X_WB)
             row["collision_free"] = bool(real.collision_free)
-            row.update(_spread(covariance_W))
+            row.update(spread(covariance_W))
             row["inference_ms"] = real.timing_ms["total"]
             rows.append(row)
             moves = _capture_shifts(

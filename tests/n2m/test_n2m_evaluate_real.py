@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from n2m_drake.n2m import evaluate as evaluate_module
+from n2m_drake.n2m import pose_metrics
 from n2m_drake.n2m.data.capture import capture_poses, capture_scene
 from n2m_drake.n2m.data.rollouts import (
     Rollout,
@@ -201,20 +202,20 @@ def test_moves_are_measured_against_the_modes_world_frame_shape():
         covariances=np.array([np.diag([0.2**2, 0.02**2, 0.01]), np.eye(3)]),
     )
     X_WB = np.array([0.0, 0.0, np.pi / 2])  # the cloud's base frame: x_B = +y_W
-    covariance_W = evaluate_module._mode_covariance_W(result, X_WB)
+    covariance_W = pose_metrics.mode_covariance_W(result, X_WB)
     np.testing.assert_allclose(covariance_W, np.diag([0.02**2, 0.2**2]), atol=1e-12)
-    spread = evaluate_module._spread(covariance_W)
+    spread = pose_metrics.spread(covariance_W)
     assert spread["mode_sigma_minor_m"] == pytest.approx(0.02)
     assert spread["mode_sigma_major_m"] == pytest.approx(0.2)
     assert spread["mode_sigma_m"] == pytest.approx(np.sqrt((0.2**2 + 0.02**2) / 2))
-    along = evaluate_module._move_in_spread(np.array([0.0, 0.2]), covariance_W)
-    across = evaluate_module._move_in_spread(np.array([0.02, 0.0]), covariance_W)
+    along = pose_metrics.move_in_spread(np.array([0.0, 0.2]), covariance_W)
+    across = pose_metrics.move_in_spread(np.array([0.02, 0.0]), covariance_W)
     assert along == pytest.approx((1.0, 0.0), abs=1e-9)
     assert across == pytest.approx((1.0, 0.02), abs=1e-9)
 
 
 def test_median_ci95_brackets_the_median_and_is_seeded():
-    median_ci95 = evaluate_module.median_ci95
+    median_ci95 = pose_metrics.median_ci95
     rng = np.random.default_rng(3)
     values = rng.exponential(0.03, 29)
     lo, hi = median_ci95(values)
