@@ -135,7 +135,7 @@ def test_seeds_run_in_turn_for_every_policy_and_partial_results_are_written(tmp_
     result = json.loads((tmp_path / "results.json").read_text())
     assert result["complete"] and result["seeds_done"] == {"expert": 2, "transformer": 2}
     partial = {**result, "complete": False, "seeds_done": {"expert": 2, "transformer": 1}}
-    from n2m_drake.experiments.n2m_tables import benchmark_result_table
+    from n2m_drake.experiments.closed_loop_tables import benchmark_result_table
 
     assert (
         "Partial (rerun the command to continue): seeds done expert 2, transformer 1 (of 2), × 2"

@@ -38,7 +38,8 @@ import numpy as np
 from n2m_drake.backends import BACKENDS
 from n2m_drake.cli import UserError, add_workers_argument, positive_int, run_main
 from n2m_drake.experiments import reposition
-from n2m_drake.experiments.n2m_tables import benchmark_result_table, load_json
+from n2m_drake.experiments.closed_loop_tables import benchmark_result_table
+from n2m_drake.experiments.n2m_tables import load_json
 from n2m_drake.paths import repo_path, shipped_n2m_checkpoint, shipped_policy
 from n2m_drake.runs import write_atomic, write_json, write_png
 from n2m_drake.tasks import task_names

@@ -32,14 +32,16 @@ import shlex
 from pathlib import Path
 
 from n2m_drake.cli import UserError, run_main
-from n2m_drake.experiments.n2m_tables import (
+from n2m_drake.experiments.closed_loop_tables import (
     benchmark_table,
     demo_seeds_table,
+    reposition_table,
+    sequence_table,
+)
+from n2m_drake.experiments.n2m_tables import (
     load_json,
     n2m_table,
     pretraining_table,
-    reposition_table,
-    sequence_table,
     view_source_table,
 )
 from n2m_drake.experiments.study import STUDY_NAMES
