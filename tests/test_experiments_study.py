@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from n2m_drake.cli import UserError
+from n2m_drake.cli import StopSignalError, UserError
 from n2m_drake.experiments import study
 from n2m_drake.n2m.train_config import parse_args as parse_train_args
 
@@ -156,6 +156,45 @@ def test_an_interrupted_training_resumes_its_run_directory(tmp_path, rollout_fac
     assert off[off.index("--copy_to") + 1].endswith("positional_off.pt")
     assert off[off.index("--rotation_deg") + 1] == "0"
     assert "--epochs" in off  # --quick: a training of a few steps, explicit flags (not --debug)
+
+
+def test_a_stop_signal_stops_the_study_and_keeps_the_training_to_resume(
+    tmp_path, rollout_factory, monkeypatch
+):
+    """SIGTERM reaching a training (exit 143) or the closed-loop trials is no failure of the
+    variant: the study stops with it, the run directory stays for --resume, nothing is
+    recorded as a train_error or eval_error."""
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    out = tmp_path / "out"
+    run_dir = out / "train" / "positional_on" / "2026-01-01" / "00-00-00_pick_point_bert_s0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "checkpoint_last.pt").write_bytes(b"")
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    monkeypatch.setattr(
+        study.subprocess, "run", lambda cmd, **kw: subprocess.CompletedProcess(cmd, 143)
+    )
+    with pytest.raises(StopSignalError, match="positional_on's training was stopped"):
+        study.main(_argv("positional", tmp_path / "data", out))
+    assert run_dir.is_dir()  # not set aside as failed: the next run resumes it
+    assert not (out / "results.json").exists()
+
+    def fake_train(cmd, **kw):
+        copy_to = Path(cmd[cmd.index("--copy_to") + 1])
+        copy_to.with_suffix(".metrics.json").write_text(json.dumps({"epochs_done": 3}))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    def stopped(task, predictors, trials, seed, policy, **kw):
+        if predictors == ["n2m"]:
+            raise StopSignalError(15)
+        return _fake_reposition([])(task, predictors, trials, seed, policy, **kw)
+
+    monkeypatch.setattr(study.subprocess, "run", fake_train)
+    monkeypatch.setattr(study.reposition, "run", stopped)
+    with pytest.raises(StopSignalError):
+        study.main(_argv("positional", tmp_path / "data", out))
+    assert not (out / "results.json").exists()  # no eval_error row was written
+    assert study._stop_signal(130) == 2 and study._stop_signal(-15) == 15
+    assert study._stop_signal(1) is None and study._stop_signal("timeout") is None
 
 
 def test_flags_that_clash_or_changed_are_refused(tmp_path, rollout_factory, monkeypatch):

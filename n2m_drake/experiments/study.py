@@ -46,7 +46,9 @@ flags are stored beside its checkpoint (``<variant>.study.json``), and a rerun w
 (other ``--train_args``, ``--quick`` or not) into the same ``--output_dir`` is refused rather
 than mixed. A training that fails, or runs past twice its time budget + 15 min, is recorded
 (``train_error``, the log's last line) and retried from scratch by the next run; a variant whose
-evaluation fails is recorded (``eval_error``); the study goes on. A training that its own
+evaluation fails is recorded (``eval_error``); the study goes on. SIGTERM / Ctrl-C stops the
+study (also when only a training got it): the training keeps its run directory and the same
+command resumes it, and the trials finished so far are kept. A training that its own
 ``--max_minutes`` stopped short of the epochs it asked for (a busy machine) is kept and
 counted in the table ("cut by the time budget"): its figure is not the planned run's.
 ``results.json`` (atomic) is rewritten after every variant; ``table.md`` and ``success.png``
@@ -58,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -65,7 +68,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from n2m_drake.backends import BACKENDS
-from n2m_drake.cli import UserError, add_workers_argument, positive_int, run_main
+from n2m_drake.cli import (
+    StopSignalError,
+    UserError,
+    add_workers_argument,
+    positive_int,
+    run_main,
+)
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.benchmark import mean_std
 from n2m_drake.experiments.n2m_tables import load_json
@@ -256,6 +265,11 @@ def train_variant(variant: Variant, args, out_dir: Path) -> dict:
         except subprocess.TimeoutExpired:
             f.write(f"timed out after {timeout / 60:.0f} min\n")
             code = "timeout"
+    signum = _stop_signal(code)
+    if signum is not None:  # stopped (the study's group or the training itself): resumable
+        raise StopSignalError(
+            signum, f"{variant.name}'s training was stopped by a signal; the same command resumes"
+        )
     metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     if code != 0 or metrics is None:
         if runs:  # a run that does not resume is set aside: the next study run starts afresh
@@ -263,6 +277,18 @@ def train_variant(variant: Variant, args, out_dir: Path) -> dict:
         lines = [line for line in log.read_text().splitlines() if line.strip()]
         return {"train_error": f"exit {code}: {lines[-1] if lines else 'no output'}"}
     return metrics
+
+
+def _stop_signal(code) -> int | None:
+    """The stop signal (SIGTERM / SIGINT) a training's exit status says it was stopped by:
+    n2m.train exits with 128 + the signal (`cli.run_main`), a process killed outright with
+    minus the signal; None for any other status (a failure or success)."""
+    if not isinstance(code, int):
+        return None
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        if code in (128 + signum, -signum):
+            return int(signum)
+    return None
 
 
 def budget_cut(metrics: dict) -> bool | None:
@@ -320,6 +346,8 @@ def _evaluate(variant: Variant, metrics: dict, args, policy: str, trials: int, c
             checkpoint=str(checkpoint),
             output=args.output_dir / "reposition" / f"{variant.name}.json", **common,
         )  # fmt: skip
+    except StopSignalError:
+        raise  # the study is being stopped: not a failed evaluation (the next run resumes it)
     except UserError as e:
         return row | {"eval_error": str(e)}
     summary = result["summary"]["n2m"]
