@@ -104,6 +104,24 @@ def test_n2m_table_reports_real_captures_and_labels_rendered_ones(tmp_path):
     assert lines.index(drop) > rendered_header > lines.index(pick)
 
 
+def test_policy_table_names_policies_by_their_files_and_shows_recoloured_scenes(tmp_path):
+    def evaluation(successes, command):
+        return {"task": "pick", "policy": "cnn", "successes": successes, "num_trials": 50,
+                "success_rate": successes / 50, "success_rate_ci95": [0.1, 0.9],
+                "command": command}  # fmt: skip
+
+    policies = tmp_path / "artifacts" / "policies" / "pick"
+    _write(policies / "cnn_eval_reference.json", evaluation(47, "eval cnn"))
+    _write(policies / "cnn_eval_reference_recoloured.json", evaluation(5, "eval cnn recoloured"))
+    _write(policies / "cnn_appearance_eval_reference.json", evaluation(45, "eval appearance"))
+    lines = report.policy_table(tmp_path)
+    cnn = next(line for line in lines if line.startswith("| pick | cnn |"))
+    appearance = next(line for line in lines if line.startswith("| pick | cnn_appearance |"))
+    assert "| 47/50 (0.94, 95% CI 0.10–0.90) | 5/50 (0.10," in cnn and "eval cnn recoloured" in cnn
+    assert "| 45/50 (0.90, 95% CI 0.10–0.90) | — | — |" in appearance  # not measured: a dash
+    assert "recoloured furniture" in lines[-4]  # the header
+
+
 def test_reposition_table_gives_the_ratio_to_the_oracle_and_modes(tmp_path):
     summary = {"n2m": {"successes": 8, "trials": 10, "ci95": [0.5, 0.95], "mode_counts": [4, 6]},
                "oracle": {"successes": 10, "trials": 10, "ci95": [0.7, 1.0],

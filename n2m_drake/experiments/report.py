@@ -121,34 +121,39 @@ def task_area_cell(policy: dict | None, expert: dict | None) -> str:
 
 
 def policy_table(root: Path) -> list[str]:
-    """Each shipped policy at its reference pose and, where measured, over the basin square
+    """Each shipped policy at its reference pose and, where measured, at the reference in
+    recoloured scenes (`policies.evaluate --random_appearance`), over the basin square
     (0.2 × 0.2 m, ±10° around the reference: `policies.evaluate --poses region:basin`) and
     over the task area (2 × 2 m, ±30°: `--poses region:task_area`, beside the expert on the
-    same poses — the pose sensitivity)."""
+    same poses — the pose sensitivity). A policy is named by its files' prefix
+    (``<name>_eval_reference.json``: ``cnn``, ``cnn_appearance``, …)."""
     rows = []
     for path in sorted((root / "artifacts" / "policies").glob("*/*_eval_reference.json")):
+        name = path.name.removesuffix("_eval_reference.json")
         cells, commands = [], []
         for m in (
             load_json(path),
-            load_json(path.with_name(path.name.replace("reference", "basin"))),
+            load_json(path.with_name(f"{name}_eval_reference_recoloured.json")),
+            load_json(path.with_name(f"{name}_eval_basin.json")),
         ):
             cell, command = _eval_cell(m)
             cells.append(cell)
             commands += [command] if command else []
-        area = load_json(path.with_name(path.name.replace("reference", "task_area")))
+        area = load_json(path.with_name(f"{name}_eval_task_area.json"))
         expert = load_json(path.with_name("expert_eval_task_area.json"))
         commands += [f"`{x['command']}`" for x in (area, expert) if x and x.get("command")]
         m = load_json(path)
         rows.append(
-            f"| {m['task']} | {m['policy']} | {cells[0]} | {cells[1]} | "
+            f"| {m['task']} | {name} | {cells[0]} | {cells[1]} | {cells[2]} | "
             f"{task_area_cell(area, expert)} | {'; '.join(commands)} |"
         )
     if not rows:
         return ["_No policy evaluations yet._"]
     return [
-        "| task | policy | success at the reference pose | over the basin square "
-        "(0.2 × 0.2 m, ±10°) | over the task area (2 × 2 m, ±30°) | commands |",
-        "|---|---|---|---|---|---|",
+        "| task | policy | success at the reference pose | at the reference, recoloured "
+        "furniture | over the basin square (0.2 × 0.2 m, ±10°) | over the task area "
+        "(2 × 2 m, ±30°) | commands |",
+        "|---|---|---|---|---|---|---|",
         *rows,
     ]
 
