@@ -260,9 +260,9 @@ def budget_minutes(max_minutes: float | None) -> float | None:
 
 def _encoder_from_args(args: argparse.Namespace):
     """The ``--encoder`` config with ``--num_groups`` (an encoder without tokens: an error)."""
-    if args.num_groups is None:
-        return encoder_config(args.encoder)
     default = encoder_config(args.encoder)
+    if args.num_groups is None:
+        return default
     if not hasattr(default, "num_groups"):
         raise UserError(f"--num_groups applies to point_bert, not to --encoder {args.encoder}")
     return encoder_config(args.encoder, num_groups=args.num_groups)
