@@ -241,3 +241,16 @@ def test_quick_ablation_trains_evaluates_and_resumes(tmp_path, rollout_factory):
 def test_train_cli_accepts_no_viewpoint_augmentation():
     args = parse_train_args(["--task", "pick", "--data", "d", "--num_viewpoints", "0"])
     assert args.num_viewpoints == 0
+
+
+def test_values_selects_the_runs_and_keeps_finished_ones(tmp_path):
+    runs = study.variants("viewpoints", 1, False)
+    assert [v.value for v in runs if study.selected(v, ["0", "100"], tmp_path)] == ["0", "100"]
+    assert all(study.selected(v, None, tmp_path) for v in runs)
+    # A finished training of a value not named stays in the results.
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "viewpoints_30.metrics.json").write_text("{}")
+    assert [v.value for v in runs if study.selected(v, ["0"], tmp_path)] == ["0", "30"]
+    study.check_values("viewpoints", ["0", "1000"])
+    with pytest.raises(UserError, match="--values: 50 not among --study viewpoints"):
+        study.check_values("viewpoints", ["50", "0"])

@@ -53,7 +53,10 @@ command resumes it, and the trials finished so far are kept. A training that its
 counted in the table ("cut by the time budget"): its figure is not the planned run's.
 ``results.json`` (atomic) is rewritten after every variant; ``table.md`` and ``success.png``
 (success per value, mean ± std over seeds, Oracle and Reachability as lines) at the end.
-``--quick``: the first two values, one seed, a training of a few steps and one trial each (CI).
+``--values`` trains only the values named (in the study's order; e.g. ``--values 0 100`` for
+the two ends of a long ablation first); variants of other values whose training already
+finished stay in the results. ``--quick``: the first two values, one seed, a training of a few
+steps and one trial each (CI).
 """
 
 from __future__ import annotations
@@ -172,6 +175,26 @@ def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None)
         for k in seed_list
         for value in values
     ]
+
+
+def selected(variant: Variant, values: list[str] | None, out_dir: Path) -> bool:
+    """Whether this run trains and judges `variant`: every variant without ``--values``; else
+    those of the values named, and those of other values whose training already finished
+    (their figures stay in the results)."""
+    if values is None or variant.value in values:
+        return True
+    return (out_dir / "checkpoints" / f"{variant.name}.metrics.json").is_file()
+
+
+def check_values(study: str, values: list[str] | None) -> None:
+    """Refuses a ``--values`` entry that is not one of the study's values."""
+    known = _studies(None)[study].values
+    unknown = [v for v in values or () if v not in known]
+    if unknown:
+        raise UserError(
+            f"--values: {', '.join(unknown)} not among --study {study}'s values "
+            f"({', '.join(known)})"
+        )
 
 
 def evaluation_scenes(study: str, data: Path, quick: bool) -> SceneGroup:
@@ -370,6 +393,7 @@ def run(args, command: str) -> dict:
     spec = _studies(args.pretrained)[args.study]
     policy = args.policy or shipped_policy(args.task)
     planned = variants(args.study, args.seeds, args.quick, args.pretrained)
+    check_values(args.study, args.values)
     for variant in planned:  # every refusal (flags, a changed earlier run) before any work
         _timeout_s(train_argv(variant, args, out_dir / "train" / variant.name))
     scenes = evaluation_scenes(args.study, args.data, args.quick)
@@ -401,6 +425,8 @@ def run(args, command: str) -> dict:
         "runs": [],
     }
     for variant in planned:
+        if not selected(variant, args.values, out_dir):
+            continue
         metrics = train_variant(variant, args, out_dir)
         result["runs"].append(_evaluate(variant, metrics, args, policy, trials, common))
         result["aggregate"] = aggregate(args.study, result["runs"], baselines)
@@ -421,6 +447,7 @@ def main(argv=None) -> int:
     parser.add_argument("--data", type=Path, required=True, help="rollouts (n2m.data.collect)")
     parser.add_argument("--seeds", type=positive_int, default=3, help="per value, seeded studies")
     parser.add_argument("--trials", type=positive_int, default=50, help="per run")
+    parser.add_argument("--values", nargs="+", help="only these values of the studied factor")
     parser.add_argument("--train_args", default="", help="n2m.train flags shared by every run")
     parser.add_argument("--pretrained", help="encoder.pt for --study pretrained")
     parser.add_argument("--policy", help="default artifacts/policies/<task>/cnn.pt")

@@ -67,7 +67,8 @@ def studies_table(root: Path) -> list[str]:
         partial = ""
         if planned and not set(planned) <= done:
             finished = sum(name in done for name in planned)
-            partial = f"; partial: {finished} of {len(planned)} runs, rerun the command to go on"
+            how = "without --values" if " --values " in result["command"] else "the command"
+            partial = f"; partial: {finished} of {len(planned)} runs, rerun {how} to go on"
         lines += [
             f"**{result['task']}: {result['study']}** ({result['trials']} trials per run, "
             f"{result['seeds']} seed(s) per value{scenes}{partial}) — `{result['command']}`",
