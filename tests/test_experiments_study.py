@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from n2m_drake.cli import StopSignalError, UserError
-from n2m_drake.experiments import study
+from n2m_drake.experiments import study, study_train
 from n2m_drake.n2m.train_config import parse_args as parse_train_args
 
 
@@ -104,7 +104,7 @@ def _fake_reposition(calls):
         calls.append((predictors, kw["output"].name))
         summary = {p: {"success_rate": 1.0, "successes": trials, "trials": trials}
                    for p in predictors}  # fmt: skip
-        return {"summary": summary}
+        return {"summary": summary, "params": {"task": task, "policy": policy, "seed": seed}}
 
     return run
 
@@ -144,10 +144,11 @@ def test_an_interrupted_training_resumes_its_run_directory(tmp_path, rollout_fac
         commands.append(cmd)
         copy_to = Path(cmd[cmd.index("--copy_to") + 1])
         copy_to.parent.mkdir(parents=True, exist_ok=True)
+        copy_to.write_bytes(b"checkpoint")
         copy_to.with_suffix(".metrics.json").write_text(json.dumps({"epochs_done": 3}))
         return subprocess.CompletedProcess(cmd, 0)
 
-    monkeypatch.setattr(study.subprocess, "run", fake_train)
+    monkeypatch.setattr(study_train.subprocess, "run", fake_train)
     monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
     assert study.main(_argv("positional", tmp_path / "data", out)) == 0
     on, off = commands
@@ -171,7 +172,7 @@ def test_a_stop_signal_stops_the_study_and_keeps_the_training_to_resume(
     (run_dir / "checkpoint_last.pt").write_bytes(b"")
     monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
     monkeypatch.setattr(
-        study.subprocess, "run", lambda cmd, **kw: subprocess.CompletedProcess(cmd, 143)
+        study_train.subprocess, "run", lambda cmd, **kw: subprocess.CompletedProcess(cmd, 143)
     )
     with pytest.raises(StopSignalError, match="positional_on's training was stopped"):
         study.main(_argv("positional", tmp_path / "data", out))
@@ -180,6 +181,7 @@ def test_a_stop_signal_stops_the_study_and_keeps_the_training_to_resume(
 
     def fake_train(cmd, **kw):
         copy_to = Path(cmd[cmd.index("--copy_to") + 1])
+        copy_to.write_bytes(b"checkpoint")
         copy_to.with_suffix(".metrics.json").write_text(json.dumps({"epochs_done": 3}))
         return subprocess.CompletedProcess(cmd, 0)
 
@@ -188,13 +190,13 @@ def test_a_stop_signal_stops_the_study_and_keeps_the_training_to_resume(
             raise StopSignalError(15)
         return _fake_reposition([])(task, predictors, trials, seed, policy, **kw)
 
-    monkeypatch.setattr(study.subprocess, "run", fake_train)
+    monkeypatch.setattr(study_train.subprocess, "run", fake_train)
     monkeypatch.setattr(study.reposition, "run", stopped)
     with pytest.raises(StopSignalError):
         study.main(_argv("positional", tmp_path / "data", out))
     assert not (out / "results.json").exists()  # no eval_error row was written
-    assert study._stop_signal(130) == 2 and study._stop_signal(-15) == 15
-    assert study._stop_signal(1) is None and study._stop_signal("timeout") is None
+    assert study_train.stop_signal(130) == 2 and study_train.stop_signal(-15) == 15
+    assert study_train.stop_signal(1) is None and study_train.stop_signal("timeout") is None
 
 
 def test_flags_that_clash_or_changed_are_refused(tmp_path, rollout_factory, monkeypatch):
@@ -254,3 +256,69 @@ def test_values_selects_the_runs_and_keeps_finished_ones(tmp_path):
     study.check_values("viewpoints", ["0", "1000"])
     with pytest.raises(UserError, match="--values: 50 not among --study viewpoints"):
         study.check_values("viewpoints", ["50", "0"])
+
+
+def _fake_training(commands):
+    def train(cmd, **kw):
+        commands.append(cmd)
+        copy_to = Path(cmd[cmd.index("--copy_to") + 1])
+        copy_to.parent.mkdir(parents=True, exist_ok=True)
+        copy_to.write_bytes(b"checkpoint " + copy_to.name.encode())
+        copy_to.with_suffix(".metrics.json").write_text(json.dumps({"epochs_done": 3}))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    return train
+
+
+def _trials_file(path, checkpoint, successes, trials=1):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    params = {"task": "pick", "policy": "artifacts/policies/pick/cnn.pt", "seed": 1000,
+              "checkpoint": str(checkpoint), "n2m_inference": study.INFERENCE_VERSION}  # fmt: skip
+    summary = {"n2m": {"success_rate": successes / trials, "successes": successes,
+                       "trials": trials, "trial_errors": 0}}  # fmt: skip
+    path.write_text(json.dumps({**params, "params": params, "summary": summary, "trials": []}))
+
+
+def test_a_run_of_the_same_recipe_is_copied_from_another_study(tmp_path, rollout_factory,
+                                                               monkeypatch):  # fmt: skip
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    first, second = tmp_path / "positional", tmp_path / "encoder"
+    commands, calls = [], []
+    monkeypatch.setattr(study_train.subprocess, "run", _fake_training(commands))
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition(calls))
+    assert study.main(_argv("positional", tmp_path / "data", first)) == 0
+    _trials_file(first / "reposition" / "positional_on.json",
+                 first / "checkpoints" / "positional_on.pt", 0)  # fmt: skip
+    commands.clear()
+    argv = _argv("encoder", tmp_path / "data", second, "--reuse", str(first))
+    assert study.main(argv) == 0
+    # "point_bert" is the default encoder: the positional study's "on" run, not trained again.
+    assert [c[c.index("--copy_to") + 1].split("/")[-1] for c in commands] == ["encoder_pointnet.pt"]
+    copied = second / "checkpoints" / "encoder_point_bert"
+    assert Path(f"{copied}.pt").read_bytes() == b"checkpoint positional_on.pt"
+    stamp = json.loads(Path(f"{copied}.study.json").read_text())
+    assert stamp["reused_from"] == str(first / "checkpoints" / "positional_on")
+    assert "--encoder" in stamp["train_argv"]  # its own flags, for the next run's check
+    trials = json.loads((second / "reposition" / "encoder_point_bert.json").read_text())
+    assert trials["params"]["checkpoint"] == f"{copied}.pt" == trials["checkpoint"]
+    # The "off" run is another recipe (no positional augmentation): nothing else was copied.
+    assert not (second / "checkpoints" / "encoder_pointnet.study.json").read_text().count("reused")
+
+
+def test_a_finished_run_without_its_checkpoint_keeps_its_trials(tmp_path, rollout_factory,
+                                                                monkeypatch):  # fmt: skip
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    out, calls = tmp_path / "out", []
+    monkeypatch.setattr(study_train.subprocess, "run", _fake_training([]))
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition(calls))
+    assert study.main(_argv("positional", tmp_path / "data", out)) == 0
+    # A fresh clone: the study's checkpoints (not committed) are gone, their trials are kept.
+    for name in ("on", "off"):
+        (out / "checkpoints" / f"positional_{name}.pt").unlink()
+    _trials_file(out / "reposition" / "positional_on.json", "x.pt", 0)
+    calls.clear()
+    assert study.main(_argv("positional", tmp_path / "data", out)) == 0
+    on, off = json.loads((out / "results.json").read_text())["runs"]
+    assert on["success_rate"] == 0.0 and "eval_error" not in on  # read back, not rerun
+    assert "positional_off.pt is missing" in off["eval_error"]  # its trials are not in a file
+    assert calls == [(["oracle", "reachability"], "baselines.json")]

@@ -53,7 +53,12 @@ command resumes it, and the trials finished so far are kept. A training that its
 counted in the table ("cut by the time budget"): its figure is not the planned run's.
 ``results.json`` (atomic) is rewritten after every variant; ``table.md`` and ``success.png``
 (success per value, mean ± std over seeds, Oracle and Reachability as lines) at the end.
-``--values`` trains only the values named (in the study's order; e.g. ``--values 0 100`` for
+Study checkpoints are not committed (their metrics, configs and trials are): in a fresh clone a
+finished variant's figures are read back from its trials, and a variant whose trials are
+unfinished is an ``eval_error`` that says how to train it again. ``--reuse STUDY_DIR …`` copies
+a variant that another study already ran with the same recipe (every n2m.train setting but the
+output folder: the ablations' default run is one run) with its trials, instead of training it
+again. ``--values`` trains only the values named (in the study's order; e.g. ``--values 0 100`` for
 the two ends of a long ablation first); variants of other values whose training already
 finished stay in the results. ``--quick``: the first two values, one seed, a training of a few
 steps and one trial each (CI).
@@ -63,11 +68,7 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import signal
-import subprocess
 import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from n2m_drake.backends import BACKENDS
@@ -81,247 +82,30 @@ from n2m_drake.cli import (
 from n2m_drake.experiments import reposition
 from n2m_drake.experiments.benchmark import mean_std
 from n2m_drake.experiments.n2m_tables import load_json
+from n2m_drake.experiments.reposition_resume import SCENE_KEYS
 from n2m_drake.experiments.study_report import plot, table
-from n2m_drake.n2m.train_config import budget_minutes
-from n2m_drake.n2m.train_config import parse_args as parse_train_args
+from n2m_drake.experiments.study_spec import (
+    STUDY_NAMES,
+    Variant,
+    check_values,
+    evaluation_scenes,
+    selected,
+    studies,
+    variants,
+)
+from n2m_drake.experiments.study_train import (
+    budget_cut,
+    timeout_s,
+    train_argv,
+    train_variant,
+)
+from n2m_drake.n2m.inference import INFERENCE_VERSION
 from n2m_drake.paths import shipped_policy
 from n2m_drake.runs import write_atomic, write_json
-from n2m_drake.scene import SceneGroup
 from n2m_drake.tasks import task_names
 
 QUICK_TRIALS = 1
-# A training of a few steps; the variant's own flags come after these and win.
-QUICK_TRAIN_ARGS = ("--epochs", "2", "--batch_size", "4", "--items_per_epoch", "8",
-                    "--max_val_items", "8", "--num_workers", "0", "--max_minutes", "5")  # fmt: skip
 BASELINES = ("oracle", "reachability")
-# n2m.train flags the study sets itself: not accepted in --train_args.
-RESERVED_FLAGS = {
-    "--task", "--data", "--output_dir", "--copy_to", "--resume", "--debug", "--seed", "--cache_dir"
-}  # fmt: skip
-
-
-@dataclass(frozen=True)
-class Variant:
-    """One training run of a study: its value of the studied factor and its own flags."""
-
-    name: str
-    value: str
-    seed: int
-    train_args: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class Study:
-    factor: str  # the axis label
-    values: tuple[str, ...]
-    flags: dict  # value -> n2m.train flags
-    numeric: bool = False  # values on a log axis (counts)
-    seeded: bool = False  # one run per --seeds (else one)
-
-
-def _studies(pretrained: str | None) -> dict[str, Study]:
-    counts = ("5", "10", "20", "40", "70")
-    views = ("0", "10", "30", "100", "300", "1000")
-    encoders = ("point_bert", "pointnet", "pointnet2_ssg")
-    scenes = ("1", "2", "3", "4", "5")
-    return {
-        "data_efficiency": Study(
-            "successful rollouts", counts, {n: ("--max_rollouts", n) for n in counts},
-            numeric=True, seeded=True,
-        ),
-        "viewpoints": Study(
-            "candidate viewpoints M", views, {m: ("--num_viewpoints", m) for m in views},
-            numeric=True,
-        ),
-        "view_source": Study(
-            "training views", ("stitched", "simulator"),
-            {v: ("--view_source", v) for v in ("stitched", "simulator")},
-        ),
-        "positional": Study(
-            "positional augmentation", ("on", "off"),
-            {"on": (), "off": ("--rotation_deg", "0", "--translation_m", "0")},
-        ),
-        "encoder": Study("encoder", encoders, {e: ("--encoder", e) for e in encoders}),
-        "pretrained": Study(
-            "encoder initialisation", ("pretrained", "random"),
-            {"pretrained": ("--pretrained", pretrained or ""), "random": ()},
-        ),
-        "generalization": Study(
-            "training scenes", scenes, {n: ("--max_scenes", n) for n in scenes},
-            numeric=True, seeded=True,
-        ),
-    }  # fmt: skip
-
-
-STUDY_NAMES = tuple(_studies(None))
-
-
-def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None) -> list[Variant]:
-    """The study's training runs, in order: every value with seed 0, then every value with
-    seed 1, … (an interrupted study has a whole curve at the first seeds, not a few values at
-    every seed)."""
-    spec = _studies(pretrained)[study]
-    if study == "pretrained" and not pretrained:
-        raise UserError("--study pretrained needs --pretrained ENCODER.pt (from n2m.pretrain)")
-    values = spec.values[:2] if quick else spec.values
-    seed_list = range(1 if quick or not spec.seeded else seeds)
-    return [
-        Variant(
-            f"{study}_{value}" + (f"_s{k}" if spec.seeded else ""),
-            value,
-            k,
-            (*spec.flags[value], "--seed", str(k)),
-        )
-        for k in seed_list
-        for value in values
-    ]
-
-
-def selected(variant: Variant, values: list[str] | None, out_dir: Path) -> bool:
-    """Whether this run trains and judges `variant`: every variant without ``--values``; else
-    those of the values named, and those of other values whose training already finished
-    (their figures stay in the results)."""
-    if values is None or variant.value in values:
-        return True
-    return (out_dir / "checkpoints" / f"{variant.name}.metrics.json").is_file()
-
-
-def check_values(study: str, values: list[str] | None) -> None:
-    """Refuses a ``--values`` entry that is not one of the study's values."""
-    known = _studies(None)[study].values
-    unknown = [v for v in values or () if v not in known]
-    if unknown:
-        raise UserError(
-            f"--values: {', '.join(unknown)} not among --study {study}'s values "
-            f"({', '.join(known)})"
-        )
-
-
-def evaluation_scenes(study: str, data: Path, quick: bool) -> SceneGroup:
-    """The scene group of the study's test scenes: for ``generalization``, the collection's
-    own group (what it varies, its fixed layout), every trial its own scene; else the
-    default (every trial its own layout). Refuses a collection with too few scenes."""
-    if study != "generalization":
-        return SceneGroup()
-    group = (load_json(data / "manifest.json") or {}).get("collect", {}).get("scenes", {})
-    needed = int(_studies(None)[study].values[1 if quick else -1])
-    if group.get("count", 0) < needed:
-        raise UserError(
-            f"--data: {data} is not a collection of >= {needed} scenes (the generalization "
-            f"study needs n2m.data.collect --scenes {needed}); its scenes: {group or 'none'}"
-        )
-    return SceneGroup(group["vary"], group.get("layout_seed"))
-
-
-def shared_train_args(text: str, study: str) -> list[str]:
-    """``--train_args`` as a list; a flag the study sets itself (or varies) is refused."""
-    try:
-        argv = shlex.split(text)
-    except ValueError as e:
-        raise UserError(f"--train_args {text!r}: {e}") from None
-    varied = {flag for flags in _studies(None)[study].flags.values() for flag in flags[::2]}
-    clash = sorted({a.split("=", 1)[0] for a in argv} & (RESERVED_FLAGS | varied))
-    if clash:
-        raise UserError(f"--train_args: {', '.join(clash)} is set by the study itself")
-    return argv
-
-
-def train_argv(variant: Variant, args, train_dir: Path) -> list[str]:
-    """The n2m.train flags of a fresh run of `variant` (its own flags last, so they win)."""
-    argv = ["--task", args.task, "--data", str(args.data), "--output_dir", str(train_dir)]
-    if args.quick:
-        argv += QUICK_TRAIN_ARGS
-    return argv + shared_train_args(args.train_args, args.study) + list(variant.train_args)
-
-
-def _timeout_s(argv: list[str]) -> float | None:
-    """Twice the run's time budget + 15 min (None: the run has no budget); flags n2m.train
-    would refuse are a UserError here, before any work."""
-    try:
-        budget = budget_minutes(parse_train_args(argv).max_minutes)
-    except SystemExit:
-        raise UserError(f"n2m.train refuses {shlex.join(argv)} (its message above)") from None
-    return None if budget is None else 60.0 * (2 * budget + 15)
-
-
-def _run_dirs(train_dir: Path) -> list[Path]:
-    """Resumable run directories (a last checkpoint and its metrics), newest last."""
-    runs = [c.parent for c in train_dir.glob("*/*/checkpoint_last.pt")]
-    runs = [r for r in runs if (r / "metrics.json").is_file()]
-    return sorted(runs, key=lambda p: p.stat().st_mtime)
-
-
-def train_variant(variant: Variant, args, out_dir: Path) -> dict:
-    """Trains (or resumes) one variant; its checkpoint's metrics, or ``{"train_error": …}``."""
-    checkpoint = out_dir / "checkpoints" / f"{variant.name}.pt"
-    train_dir = out_dir / "train" / variant.name
-    fresh = train_argv(variant, args, train_dir)
-    stamp = checkpoint.with_suffix(".study.json")
-    stored = load_json(stamp)
-    if stored is not None and stored.get("train_argv") != fresh:
-        raise UserError(
-            f"--output_dir {out_dir}: {variant.name} was trained with other flags "
-            f"({shlex.join(stored.get('train_argv', []))}); use another --output_dir"
-        )
-    metrics = load_json(checkpoint.with_suffix(".metrics.json"))
-    if metrics is not None:
-        return metrics
-    write_json(stamp, {"train_argv": fresh})
-    runs = _run_dirs(train_dir)
-    argv = ["--resume", str(runs[-1])] if runs else fresh
-    # One view cache for the study: its variants train on the same rollouts, and those with
-    # the same seed and view settings share entries (exact: no result depends on it).
-    cache = out_dir / "viewpoint_cache"
-    cmd = [sys.executable, "-m", "n2m_drake.n2m.train", *argv, "--no_progress",
-           "--copy_to", str(checkpoint), "--cache_dir", str(cache)]  # fmt: skip
-    log = out_dir / "train" / f"{variant.name}.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    print(f"[study] train {variant.name}: {shlex.join(cmd[1:])}", flush=True)
-    timeout = _timeout_s(fresh)
-    with open(log, "a") as f:
-        f.write("+ " + shlex.join(cmd) + "\n")
-        f.flush()
-        try:
-            code = subprocess.run(
-                cmd, stdout=f, stderr=subprocess.STDOUT, check=False, timeout=timeout
-            ).returncode
-        except subprocess.TimeoutExpired:
-            f.write(f"timed out after {timeout / 60:.0f} min\n")
-            code = "timeout"
-    signum = _stop_signal(code)
-    if signum is not None:  # stopped (the study's group or the training itself): resumable
-        raise StopSignalError(
-            signum, f"{variant.name}'s training was stopped by a signal; the same command resumes"
-        )
-    metrics = load_json(checkpoint.with_suffix(".metrics.json"))
-    if code != 0 or metrics is None:
-        if runs:  # a run that does not resume is set aside: the next study run starts afresh
-            runs[-1].rename(runs[-1].with_name(f"{runs[-1].name}.failed-{time.time_ns()}"))
-        lines = [line for line in log.read_text().splitlines() if line.strip()]
-        return {"train_error": f"exit {code}: {lines[-1] if lines else 'no output'}"}
-    return metrics
-
-
-def _stop_signal(code) -> int | None:
-    """The stop signal (SIGTERM / SIGINT) a training's exit status says it was stopped by:
-    n2m.train exits with 128 + the signal (`cli.run_main`), a process killed outright with
-    minus the signal; None for any other status (a failure or success)."""
-    if not isinstance(code, int):
-        return None
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        if code in (128 + signum, -signum):
-            return int(signum)
-    return None
-
-
-def budget_cut(metrics: dict) -> bool | None:
-    """Whether the time budget (``--max_minutes``) stopped the variant's training before the
-    epochs it asked for (its result then depends on the machine's load); None when its metrics
-    predate the record (``requested_epochs``)."""
-    requested = metrics.get("requested_epochs")
-    if requested is None:
-        return None
-    return metrics.get("epochs_done", 0) < requested
 
 
 def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
@@ -357,24 +141,55 @@ def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
     return {"study": study, "values": values, "baselines": lines}
 
 
-def _evaluate(variant: Variant, metrics: dict, args, policy: str, trials: int, common) -> dict:
+def _evaluate(
+    variant: Variant, metrics: dict, args, policy: str, trials: int, common: dict, scene: dict
+) -> dict:
     """The variant's N2M in closed loop; its row (an ``eval_error`` row if that fails)."""
     row = {"variant": variant.name, "value": variant.value, "seed": variant.seed}
     if "train_error" in metrics:
         return row | {"train_error": metrics["train_error"]}
     checkpoint = args.output_dir / "checkpoints" / f"{variant.name}.pt"
+    output = args.output_dir / "reposition" / f"{variant.name}.json"
+    if not checkpoint.is_file():  # study checkpoints are not committed: a fresh clone lacks them
+        summary = finished_summary(output, trials, scene)
+        if summary is None:
+            return row | {
+                "eval_error": f"{checkpoint} is missing and its {trials} trials are not all in "
+                f"{output}; delete {checkpoint.with_suffix('.metrics.json')} to train it again"
+            }
+        return row | _run_row(summary, metrics)
     try:
         result = reposition.run(
             args.task, ["n2m"], trials, reposition.DEFAULT_SEED, policy,
-            checkpoint=str(checkpoint),
-            output=args.output_dir / "reposition" / f"{variant.name}.json", **common,
+            checkpoint=str(checkpoint), output=output, **common,
         )  # fmt: skip
     except StopSignalError:
         raise  # the study is being stopped: not a failed evaluation (the next run resumes it)
     except UserError as e:
         return row | {"eval_error": str(e)}
-    summary = result["summary"]["n2m"]
-    return row | {
+    return row | _run_row(result["summary"]["n2m"], metrics)
+
+
+def finished_summary(output: Path, trials: int, scene: dict) -> dict | None:
+    """The N2M summary of a finished evaluation in `output`: all `trials` trials, none a trial
+    error, in the study's scenes (`scene`) and by the current inference; else None."""
+    result = load_json(output) or {}
+    params = result.get("params", {})
+    summary = result.get("summary", {}).get("n2m")
+    if (
+        not summary
+        or summary["trials"] != trials
+        or summary.get("trial_errors", 0)
+        or params.get("n2m_inference") != INFERENCE_VERSION
+        or any(params.get(k) != v for k, v in scene.items())
+    ):
+        return None
+    return summary
+
+
+def _run_row(summary: dict, metrics: dict) -> dict:
+    """A finished variant's row: its closed-loop `summary` (N2M's) and its training `metrics`."""
+    return {
         "success_rate": summary["success_rate"],
         "successes": summary["successes"],
         "trials": summary["trials"],
@@ -390,12 +205,12 @@ def _evaluate(variant: Variant, metrics: dict, args, policy: str, trials: int, c
 def run(args, command: str) -> dict:
     trials = QUICK_TRIALS if args.quick else args.trials
     out_dir = args.output_dir
-    spec = _studies(args.pretrained)[args.study]
+    spec = studies(args.pretrained)[args.study]
     policy = args.policy or shipped_policy(args.task)
     planned = variants(args.study, args.seeds, args.quick, args.pretrained)
     check_values(args.study, args.values)
     for variant in planned:  # every refusal (flags, a changed earlier run) before any work
-        _timeout_s(train_argv(variant, args, out_dir / "train" / variant.name))
+        timeout_s(train_argv(variant, args, out_dir / "train" / variant.name))
     scenes = evaluation_scenes(args.study, args.data, args.quick)
     common = {
         "workers": args.workers,
@@ -408,6 +223,8 @@ def run(args, command: str) -> dict:
         args.task, list(BASELINES), trials, reposition.DEFAULT_SEED, policy,
         output=out_dir / "reposition" / "baselines.json", **common,
     )  # fmt: skip
+    # What every N2M column of the study is judged in (the baselines' scenes and policy).
+    scene = {key: baselines["params"].get(key) for key in SCENE_KEYS}
     result = {
         "command": command,
         "study": args.study,
@@ -427,8 +244,8 @@ def run(args, command: str) -> dict:
     for variant in planned:
         if not selected(variant, args.values, out_dir):
             continue
-        metrics = train_variant(variant, args, out_dir)
-        result["runs"].append(_evaluate(variant, metrics, args, policy, trials, common))
+        metrics = train_variant(variant, args, out_dir, scene)
+        result["runs"].append(_evaluate(variant, metrics, args, policy, trials, common, scene))
         result["aggregate"] = aggregate(args.study, result["runs"], baselines)
         write_json(out_dir / "results.json", result)
     write_atomic(out_dir / "table.md", ("\n".join(table(result)) + "\n").encode())
@@ -449,6 +266,10 @@ def main(argv=None) -> int:
     parser.add_argument("--trials", type=positive_int, default=50, help="per run")
     parser.add_argument("--values", nargs="+", help="only these values of the studied factor")
     parser.add_argument("--train_args", default="", help="n2m.train flags shared by every run")
+    parser.add_argument(
+        "--reuse", nargs="+", type=Path, default=[], metavar="STUDY_DIR",
+        help="other studies' --output_dir: a variant of the same recipe finished there is copied",
+    )  # fmt: skip
     parser.add_argument("--pretrained", help="encoder.pt for --study pretrained")
     parser.add_argument("--policy", help="default artifacts/policies/<task>/cnn.pt")
     parser.add_argument("--quick", action="store_true", help="a smoke run of seconds per step")

@@ -1,0 +1,191 @@
+"""Training a study's variants: each an `n2m.train` subprocess (one at a time, its log beside
+it) that resumes when interrupted, is retried after a failure, and is copied instead of trained
+again when another study already ran the same recipe (``--reuse``)."""
+
+from __future__ import annotations
+
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from n2m_drake.cli import StopSignalError, UserError
+from n2m_drake.experiments.n2m_tables import load_json
+from n2m_drake.experiments.study_spec import Variant, studies
+from n2m_drake.n2m.train_config import budget_minutes
+from n2m_drake.n2m.train_config import parse_args as parse_train_args
+from n2m_drake.runs import write_atomic, write_json
+
+# A training of a few steps; the variant's own flags come after these and win.
+QUICK_TRAIN_ARGS = ("--epochs", "2", "--batch_size", "4", "--items_per_epoch", "8",
+                    "--max_val_items", "8", "--num_workers", "0", "--max_minutes", "5")  # fmt: skip
+# n2m.train flags the study sets itself: not accepted in --train_args.
+RESERVED_FLAGS = {
+    "--task", "--data", "--output_dir", "--copy_to", "--resume", "--debug", "--seed", "--cache_dir"
+}  # fmt: skip
+
+
+def shared_train_args(text: str, study: str) -> list[str]:
+    """``--train_args`` as a list; a flag the study sets itself (or varies) is refused."""
+    try:
+        argv = shlex.split(text)
+    except ValueError as e:
+        raise UserError(f"--train_args {text!r}: {e}") from None
+    varied = {flag for flags in studies(None)[study].flags.values() for flag in flags[::2]}
+    clash = sorted({a.split("=", 1)[0] for a in argv} & (RESERVED_FLAGS | varied))
+    if clash:
+        raise UserError(f"--train_args: {', '.join(clash)} is set by the study itself")
+    return argv
+
+
+def train_argv(variant: Variant, args, train_dir: Path) -> list[str]:
+    """The n2m.train flags of a fresh run of `variant` (its own flags last, so they win)."""
+    argv = ["--task", args.task, "--data", str(args.data), "--output_dir", str(train_dir)]
+    if args.quick:
+        argv += QUICK_TRAIN_ARGS
+    return argv + shared_train_args(args.train_args, args.study) + list(variant.train_args)
+
+
+def timeout_s(argv: list[str]) -> float | None:
+    """Twice the run's time budget + 15 min (None: the run has no budget); flags n2m.train
+    would refuse are a UserError here, before any work."""
+    try:
+        budget = budget_minutes(parse_train_args(argv).max_minutes)
+    except SystemExit:
+        raise UserError(f"n2m.train refuses {shlex.join(argv)} (its message above)") from None
+    return None if budget is None else 60.0 * (2 * budget + 15)
+
+
+def _run_dirs(train_dir: Path) -> list[Path]:
+    """Resumable run directories (a last checkpoint and its metrics), newest last."""
+    runs = [c.parent for c in train_dir.glob("*/*/checkpoint_last.pt")]
+    runs = [r for r in runs if (r / "metrics.json").is_file()]
+    return sorted(runs, key=lambda p: p.stat().st_mtime)
+
+
+def recipe(argv: list[str]) -> dict:
+    """What a run of these n2m.train flags is: every setting n2m.train reads from them (its
+    defaults filled in, so ``--encoder point_bert`` is the run without the flag) but
+    ``--output_dir``, which says where the run lives. Two variants of one recipe are the same
+    training run."""
+    settings = vars(parse_train_args(argv))
+    settings.pop("output_dir", None)
+    return settings
+
+
+def reuse_variant(variant: Variant, fresh: list[str], out_dir: Path, sources, scene: dict):
+    """Copies a finished run of the same recipe as `fresh` from another study's folder
+    (`sources`, searched in order) instead of training it again: its metrics and config, its
+    checkpoint while it is still there (study checkpoints are not committed), and its
+    closed-loop trials when they were run in the same scenes (`scene`: the `SCENE_KEYS` of this
+    study's trials) — their checkpoint is the same file, renamed. Returns the metrics, or None
+    when no run matches."""
+    wanted = recipe(fresh)
+    for source in map(Path, sources):
+        for stamp in sorted((source / "checkpoints").glob("*.study.json")):
+            name = stamp.name.removesuffix(".study.json")
+            metrics = load_json(source / "checkpoints" / f"{name}.metrics.json")
+            stored = load_json(stamp) or {}
+            try:
+                same = metrics is not None and recipe(stored.get("train_argv", [])) == wanted
+            except SystemExit:  # flags this n2m.train no longer takes: another recipe
+                same = False
+            if not same:
+                continue
+            here = out_dir / "checkpoints" / variant.name
+            origin = str(source / "checkpoints" / name)
+            write_json(Path(f"{here}.study.json"), {"train_argv": fresh, "reused_from": origin})
+            for suffix in (".pt", ".config.json"):
+                if Path(origin + suffix).is_file():
+                    write_atomic(f"{here}{suffix}", Path(origin + suffix).read_bytes())
+            trials = load_json(source / "reposition" / f"{name}.json")
+            target = out_dir / "reposition" / f"{variant.name}.json"
+            params = (trials or {}).get("params", {})
+            if trials and not target.exists() and all(params.get(k) == v for k, v in scene.items()):
+                for entry in (trials, params):
+                    entry["checkpoint"] = f"{here}.pt"
+                write_json(target, trials)
+            write_json(Path(f"{here}.metrics.json"), metrics)  # last: the run is finished
+            print(f"[study] {variant.name}: the same run as {origin}, copied", flush=True)
+            return metrics
+    return None
+
+
+def train_variant(variant: Variant, args, out_dir: Path, scene: dict | None = None) -> dict:
+    """Trains (or resumes, or copies from ``args.reuse``: `reuse_variant`, judged in `scene`)
+    one variant; its checkpoint's metrics, or ``{"train_error": …}``."""
+    checkpoint = out_dir / "checkpoints" / f"{variant.name}.pt"
+    train_dir = out_dir / "train" / variant.name
+    fresh = train_argv(variant, args, train_dir)
+    stamp = checkpoint.with_suffix(".study.json")
+    stored = load_json(stamp)
+    if stored is not None and stored.get("train_argv") != fresh:
+        raise UserError(
+            f"--output_dir {out_dir}: {variant.name} was trained with other flags "
+            f"({shlex.join(stored.get('train_argv', []))}); use another --output_dir"
+        )
+    metrics = load_json(checkpoint.with_suffix(".metrics.json"))
+    if metrics is not None:
+        return metrics
+    if args.reuse and not _run_dirs(train_dir):
+        metrics = reuse_variant(variant, fresh, out_dir, args.reuse, scene or {})
+        if metrics is not None:
+            return metrics
+    write_json(stamp, {"train_argv": fresh})
+    runs = _run_dirs(train_dir)
+    argv = ["--resume", str(runs[-1])] if runs else fresh
+    # One view cache for the study: its variants train on the same rollouts, and those with
+    # the same seed and view settings share entries (exact: no result depends on it).
+    cache = out_dir / "viewpoint_cache"
+    cmd = [sys.executable, "-m", "n2m_drake.n2m.train", *argv, "--no_progress",
+           "--copy_to", str(checkpoint), "--cache_dir", str(cache)]  # fmt: skip
+    log = out_dir / "train" / f"{variant.name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"[study] train {variant.name}: {shlex.join(cmd[1:])}", flush=True)
+    timeout = timeout_s(fresh)
+    with open(log, "a") as f:
+        f.write("+ " + shlex.join(cmd) + "\n")
+        f.flush()
+        try:
+            code = subprocess.run(
+                cmd, stdout=f, stderr=subprocess.STDOUT, check=False, timeout=timeout
+            ).returncode
+        except subprocess.TimeoutExpired:
+            f.write(f"timed out after {timeout / 60:.0f} min\n")
+            code = "timeout"
+    signum = stop_signal(code)
+    if signum is not None:  # stopped (the study's group or the training itself): resumable
+        raise StopSignalError(
+            signum, f"{variant.name}'s training was stopped by a signal; the same command resumes"
+        )
+    metrics = load_json(checkpoint.with_suffix(".metrics.json"))
+    if code != 0 or metrics is None:
+        if runs:  # a run that does not resume is set aside: the next study run starts afresh
+            runs[-1].rename(runs[-1].with_name(f"{runs[-1].name}.failed-{time.time_ns()}"))
+        lines = [line for line in log.read_text().splitlines() if line.strip()]
+        return {"train_error": f"exit {code}: {lines[-1] if lines else 'no output'}"}
+    return metrics
+
+
+def stop_signal(code) -> int | None:
+    """The stop signal (SIGTERM / SIGINT) a training's exit status says it was stopped by:
+    n2m.train exits with 128 + the signal (`cli.run_main`), a process killed outright with
+    minus the signal; None for any other status (a failure or success)."""
+    if not isinstance(code, int):
+        return None
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        if code in (128 + signum, -signum):
+            return int(signum)
+    return None
+
+
+def budget_cut(metrics: dict) -> bool | None:
+    """Whether the time budget (``--max_minutes``) stopped the variant's training before the
+    epochs it asked for (its result then depends on the machine's load); None when its metrics
+    predate the record (``requested_epochs``)."""
+    requested = metrics.get("requested_epochs")
+    if requested is None:
+        return None
+    return metrics.get("epochs_done", 0) < requested
