@@ -322,3 +322,27 @@ def test_a_finished_run_without_its_checkpoint_keeps_its_trials(tmp_path, rollou
     assert on["success_rate"] == 0.0 and "eval_error" not in on  # read back, not rerun
     assert "positional_off.pt is missing" in off["eval_error"]  # its trials are not in a file
     assert calls == [(["oracle", "reachability"], "baselines.json")]
+
+
+def test_a_finished_run_is_checked_against_the_rollouts_it_was_trained_on(
+    tmp_path, rollout_factory, monkeypatch
+):
+    data, out = tmp_path / "data", tmp_path / "out"
+    rollout_factory(data, 3, task="pick")
+    monkeypatch.setattr(study_train.subprocess, "run", _fake_training([]))
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    assert study.main(_argv("positional", data, out)) == 0
+    manifest = json.loads((data / "manifest.json").read_text())
+    # The same rollouts captured anew (another cloud size): kept, and said in the table.
+    manifest["rollouts"][0]["num_points"] += 1
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    assert study.main(_argv("positional", data, out)) == 0
+    result = json.loads((out / "results.json").read_text())
+    assert [r["recaptured"] for r in result["runs"]] == [True, True]
+    assert "2 trained on earlier captures" not in "\n".join(study.table(result))
+    assert "1 trained on earlier captures" in "\n".join(study.table(result))
+    # Other rollouts (another start pose): refused, nothing is mixed.
+    manifest["rollouts"][1]["X_WB"][0] += 0.01
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(UserError, match="other rollouts than positional_on"):
+        study.main(_argv("positional", data, out))

@@ -99,6 +99,7 @@ from n2m_drake.experiments.study_train import (
     train_argv,
     train_variant,
 )
+from n2m_drake.n2m.data.rollouts import fingerprint, read_manifest
 from n2m_drake.n2m.inference import INFERENCE_VERSION
 from n2m_drake.paths import shipped_policy
 from n2m_drake.runs import write_atomic, write_json
@@ -127,6 +128,7 @@ def aggregate(study: str, rows: list[dict], baselines: dict | None) -> dict:
             "trials": sum(r["trials"] for r in done),
             "eval_errors": sum("eval_error" in r for r in group),
             "budget_cut": sum(bool(r.get("budget_cut")) for r in done),
+            "recaptured": sum(bool(r.get("recaptured")) for r in done),
             "epochs_mean": mean_std([r["epochs"] for r in done if r["epochs"] is not None])[0],
             "train_minutes_mean": mean_std([r["train_minutes"] for r in done])[0],
             "best_val_nll_mean": mean_std(
@@ -199,6 +201,7 @@ def _run_row(summary: dict, metrics: dict) -> dict:
         "best_val_nll": metrics.get("best_val_nll"),
         "train_rollouts": len(metrics.get("train_rollouts", [])),
         "val_rollouts": len(metrics.get("val_rollouts", [])),
+        "recaptured": bool(metrics.get("recaptured")),
     }
 
 
@@ -225,11 +228,13 @@ def run(args, command: str) -> dict:
     )  # fmt: skip
     # What every N2M column of the study is judged in (the baselines' scenes and policy).
     scene = {key: baselines["params"].get(key) for key in SCENE_KEYS}
+    data = fingerprint(read_manifest(args.data))
     result = {
         "command": command,
         "study": args.study,
         "task": args.task,
         "data": str(args.data),
+        "data_fingerprint": data,
         "factor": spec.factor,
         "test_scenes": scenes.params(),
         "numeric": spec.numeric,
@@ -244,7 +249,7 @@ def run(args, command: str) -> dict:
     for variant in planned:
         if not selected(variant, args.values, out_dir):
             continue
-        metrics = train_variant(variant, args, out_dir, scene)
+        metrics = train_variant(variant, args, out_dir, scene, data)
         result["runs"].append(_evaluate(variant, metrics, args, policy, trials, common, scene))
         result["aggregate"] = aggregate(args.study, result["runs"], baselines)
         write_json(out_dir / "results.json", result)

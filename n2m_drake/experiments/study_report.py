@@ -37,6 +37,8 @@ def table(result: dict) -> list[str]:
         errors = f" ({failed} failed)" if failed else ""
         if v.get("budget_cut"):
             errors += f" ({v['budget_cut']} cut by the time budget)"
+        if v.get("recaptured"):
+            errors += f" ({v['recaptured']} trained on earlier captures of the rollouts)"
         nll = "—" if v["best_val_nll_mean"] is None else f"{v['best_val_nll_mean']:.2f}"
         ep = "—" if v["epochs_mean"] is None else f"{v['epochs_mean']:.0f}"
         minutes = "—" if v["train_minutes_mean"] is None else f"{v['train_minutes_mean']:.1f}"

@@ -75,13 +75,15 @@ def recipe(argv: list[str]) -> dict:
     return settings
 
 
-def reuse_variant(variant: Variant, fresh: list[str], out_dir: Path, sources, scene: dict):
+def reuse_variant(
+    variant: Variant, fresh: list[str], out_dir: Path, sources, scene: dict, data: dict | None
+):
     """Copies a finished run of the same recipe as `fresh` from another study's folder
     (`sources`, searched in order) instead of training it again: its metrics and config, its
     checkpoint while it is still there (study checkpoints are not committed), and its
     closed-loop trials when they were run in the same scenes (`scene`: the `SCENE_KEYS` of this
     study's trials) — their checkpoint is the same file, renamed. Returns the metrics, or None
-    when no run matches."""
+    when no run matches (a run on other rollouts, by `data`, does not)."""
     wanted = recipe(fresh)
     for source in map(Path, sources):
         for stamp in sorted((source / "checkpoints").glob("*.study.json")):
@@ -92,11 +94,15 @@ def reuse_variant(variant: Variant, fresh: list[str], out_dir: Path, sources, sc
                 same = metrics is not None and recipe(stored.get("train_argv", [])) == wanted
             except SystemExit:  # flags this n2m.train no longer takes: another recipe
                 same = False
-            if not same:
+            theirs = (stored.get("data") or {}).get("outcomes")
+            if not same or (data and theirs and theirs != data["outcomes"]):
                 continue
             here = out_dir / "checkpoints" / variant.name
             origin = str(source / "checkpoints" / name)
-            write_json(Path(f"{here}.study.json"), {"train_argv": fresh, "reused_from": origin})
+            write_json(
+                Path(f"{here}.study.json"),
+                {"train_argv": fresh, "data": stored.get("data"), "reused_from": origin},
+            )
             for suffix in (".pt", ".config.json"):
                 if Path(origin + suffix).is_file():
                     write_atomic(f"{here}{suffix}", Path(origin + suffix).read_bytes())
@@ -113,9 +119,31 @@ def reuse_variant(variant: Variant, fresh: list[str], out_dir: Path, sources, sc
     return None
 
 
-def train_variant(variant: Variant, args, out_dir: Path, scene: dict | None = None) -> dict:
+def data_changed(name: str, stored: dict | None, data: dict | None) -> bool:
+    """Whether a variant trained on `stored` (its collection's `fingerprint`, None when not
+    recorded) is now given `data` with the same rollouts captured anew (True: its figures are
+    of the earlier captures); other rollouts are refused."""
+    if not stored or not data:
+        return False
+    if stored["outcomes"] != data["outcomes"]:
+        raise UserError(
+            f"--data holds other rollouts than {name} was trained on ({stored['rollouts']} "
+            f"then, {data['rollouts']} now); collect them again with the same command, or use "
+            "another --output_dir"
+        )
+    if stored["captures"] != data["captures"]:
+        print(f"[study] {name}: the rollouts were captured anew since it was trained", flush=True)
+        return True
+    return False
+
+
+def train_variant(
+    variant: Variant, args, out_dir: Path, scene: dict | None = None, data: dict | None = None
+) -> dict:
     """Trains (or resumes, or copies from ``args.reuse``: `reuse_variant`, judged in `scene`)
-    one variant; its checkpoint's metrics, or ``{"train_error": …}``."""
+    one variant on the collection of fingerprint `data`; its checkpoint's metrics (with
+    ``recaptured`` when the collection was captured anew since: `data_changed`), or
+    ``{"train_error": …}``."""
     checkpoint = out_dir / "checkpoints" / f"{variant.name}.pt"
     train_dir = out_dir / "train" / variant.name
     fresh = train_argv(variant, args, train_dir)
@@ -126,14 +154,15 @@ def train_variant(variant: Variant, args, out_dir: Path, scene: dict | None = No
             f"--output_dir {out_dir}: {variant.name} was trained with other flags "
             f"({shlex.join(stored.get('train_argv', []))}); use another --output_dir"
         )
+    recaptured = data_changed(variant.name, (stored or {}).get("data"), data)
     metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     if metrics is not None:
-        return metrics
+        return metrics | {"recaptured": True} if recaptured else metrics
     if args.reuse and not _run_dirs(train_dir):
-        metrics = reuse_variant(variant, fresh, out_dir, args.reuse, scene or {})
+        metrics = reuse_variant(variant, fresh, out_dir, args.reuse, scene or {}, data)
         if metrics is not None:
             return metrics
-    write_json(stamp, {"train_argv": fresh})
+    write_json(stamp, {"train_argv": fresh, "data": data})
     runs = _run_dirs(train_dir)
     argv = ["--resume", str(runs[-1])] if runs else fresh
     # One view cache for the study: its variants train on the same rollouts, and those with

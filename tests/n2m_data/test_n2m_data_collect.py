@@ -8,6 +8,7 @@ from n2m_drake.control.base import wrap_angle
 from n2m_drake.n2m.data import collect as collect_module
 from n2m_drake.n2m.data.rollouts import (
     Rollout,
+    fingerprint,
     load_rollout,
     manifest_entry,
     read_manifest,
@@ -263,3 +264,17 @@ def test_scene_group_overrides_and_bad_groups():
     ):
         with pytest.raises(UserError):
             SceneGroup(**bad)
+
+
+def test_a_collections_fingerprint_tells_other_rollouts_from_new_captures():
+    entry = {"index": 0, "seed": 0, "scene": 1, "X_WB": [0.1, 0.2, 0.3], "success": True,
+             "num_points": 5000}  # fmt: skip
+    base = fingerprint({"rollouts": [entry]})
+    assert base == fingerprint({"rollouts": [dict(entry, wall_time_s=9.0)]})  # not content
+    recaptured = fingerprint({"rollouts": [dict(entry, num_points=4999)]})
+    assert (
+        recaptured["outcomes"]
+        == base["outcomes"]
+        != fingerprint({"rollouts": [dict(entry, success=False)]})["outcomes"]
+    )
+    assert recaptured["captures"] != base["captures"] and base["rollouts"] == 1

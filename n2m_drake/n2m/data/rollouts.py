@@ -39,6 +39,7 @@ key                shape, dtype    meaning
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import zipfile
@@ -236,6 +237,28 @@ class RolloutWriter:
 def read_manifest(root: str | Path) -> dict:
     """Reads and checks ``manifest.json``; raises RolloutFormatError with the reason."""
     return read_manifest_json(Path(root) / MANIFEST, FORMAT_VERSION, RolloutFormatError, "rollout")
+
+
+def fingerprint(manifest: dict) -> dict:
+    """What a collection holds, from its manifest, as short SHA-256 digests: ``outcomes``
+    (every rollout's index, seed, scene, start pose and success: which rollouts these are) and
+    ``captures`` (each stored scene cloud's size: how they were captured, which another capture
+    rule or renderer changes while the outcomes stay)."""
+    rollouts = manifest.get("rollouts", [])
+
+    def digest(rows) -> str:
+        return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
+
+    outcomes = [
+        [e["index"], e["seed"], e.get("scene"), [round(float(v), 6) for v in e["X_WB"]],
+         bool(e["success"])]
+        for e in rollouts
+    ]  # fmt: skip
+    return {
+        "rollouts": len(rollouts),
+        "outcomes": digest(outcomes),
+        "captures": digest([[e["index"], e.get("num_points")] for e in rollouts]),
+    }
 
 
 def load_rollouts(
