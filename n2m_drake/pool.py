@@ -182,18 +182,25 @@ def run_pool(
         raise ValueError(f"max_tasks_per_worker must be >= 1 or None, not {max_tasks_per_worker}")
     stop = SignalStop()
     with stop.installed():
-        if workers == 0:
-            if initializer is not None:
-                initializer()
-            while (task := next_task(0)) is not None:
-                with stop.armed_section():
-                    result = fn(task)
-                on_result(task, result)
-                stop.check()
-            return
-        quota = None if max_tasks_per_worker is None else workers * max_tasks_per_worker
-        while _run_generation(fn, next_task, on_result, stop, workers, initializer, quota):
-            pass  # the quota was spent and tasks may remain: a fresh pool takes them
+        try:
+            if workers == 0:
+                if initializer is not None:
+                    initializer()
+                while (task := next_task(0)) is not None:
+                    with stop.armed_section():
+                        result = fn(task)
+                    on_result(task, result)
+                    stop.check()
+                return
+            quota = None if max_tasks_per_worker is None else workers * max_tasks_per_worker
+            while _run_generation(fn, next_task, on_result, stop, workers, initializer, quota):
+                pass  # the quota was spent and tasks may remain: a fresh pool takes them
+        except Exception:
+            # A stop signal that came with the failure wins: the signal sent to a process group
+            # also kills its workers, and the broken pool must not be retried as a lost worker
+            # (a study once ran its trials to the end through SIGTERM that way).
+            stop.check()
+            raise
 
 
 def _run_generation(fn, next_task, on_result, stop: SignalStop, workers, initializer, quota):

@@ -76,3 +76,24 @@ def test_workers_zero_runs_in_this_process_and_bad_counts_are_errors():
         run_pool(_pid_of, lambda _: None, lambda t, r: None, workers=-1)
     with pytest.raises(ValueError, match="max_tasks_per_worker"):
         run_pool(_pid_of, lambda _: None, lambda t, r: None, workers=1, max_tasks_per_worker=0)
+
+
+def signal_parent_then_die(task: int) -> int:
+    """A worker task that does what SIGTERM to the process group does: stops the parent and
+    dies at the same moment."""
+    os.kill(os.getppid(), signal.SIGTERM)
+    os._exit(1)
+
+
+def test_a_stop_signal_wins_over_the_worker_it_killed():
+    tasks = iter(range(3))
+    started = []
+
+    def next_task(in_flight):
+        task = next(tasks, None)
+        started.append(task)
+        return task
+
+    with pytest.raises(StopSignalError):  # not BrokenProcessPool, which callers retry
+        run_pool(signal_parent_then_die, next_task, lambda task, result: None, workers=1)
+    assert started[:1] == [0] and None not in started
