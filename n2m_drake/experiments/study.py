@@ -228,13 +228,15 @@ def run(args, command: str) -> dict:
     )  # fmt: skip
     # What every N2M column of the study is judged in (the baselines' scenes and policy).
     scene = {key: baselines["params"].get(key) for key in SCENE_KEYS}
-    data = fingerprint(read_manifest(args.data))
+    manifest = read_manifest(args.data)
+    data = fingerprint(manifest)
     result = {
         "command": command,
         "study": args.study,
         "task": args.task,
         "data": str(args.data),
         "data_fingerprint": data,
+        "data_commands": manifest.get("commands", []),
         "factor": spec.factor,
         "test_scenes": scenes.params(),
         "numeric": spec.numeric,

@@ -73,7 +73,8 @@ def studies_table(root: Path) -> list[str]:
             partial = f"; partial: {finished} of {len(planned)} runs, rerun {how} to go on"
         lines += [
             f"**{result['task']}: {result['study']}** ({result['trials']} trials per run, "
-            f"{result['seeds']} seed(s) per value{scenes}{partial}) — `{result['command']}`",
+            f"{result['seeds']} seed(s) per value{scenes}{partial}) — `{result['command']}`"
+            + "".join(f"; its rollouts: `{c}`" for c in result.get("data_commands", [])[:1]),
             "",
             *table(result),
             "",

@@ -65,8 +65,10 @@ def test_stops_at_successes_and_resumes_after_a_kill(tmp_path, fake_trials):
     assert fake_trials["indices"] == [0, 1, 2, 3, 4, 5, 6]  # nothing done twice
     assert (stats["successes"], stats["attempts"]) == (5, 7)
     # Asking again for what is there runs nothing; other parameters are refused.
-    collect_module.collect("pick", spec, tmp_path, 5, progress=False, workers=0)
+    collect_module.collect("pick", spec, tmp_path, 5, progress=False, workers=0, command="c 1")
+    collect_module.collect("pick", spec, tmp_path, 5, progress=False, workers=0, command="c 1")
     assert len(fake_trials["indices"]) == 7
+    assert read_manifest(tmp_path)["commands"] == ["c 1"]  # how to make it again, once
     with pytest.raises(UserError, match="use the same parameters"):
         collect_module.collect("pick", spec, tmp_path, 6, base_seed=1, progress=False, workers=0)
 

@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import shlex
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -180,6 +182,7 @@ def collect(
     num_capture_poses: int = 3,
     layouts: tuple[str, ...] = (),
     scenes: SceneGroup | None = None,
+    command: str = "",
 ) -> dict:
     """Runs trials until the directory holds `successes` successful rollouts (or
     `max_attempts` trials in all); returns the manifest's stats. `capture`: where S is
@@ -187,7 +190,9 @@ def collect(
     ``start`` (the start pose itself: leaks the label, kept for the leak measurement).
     `layouts`: scenarios whose scenes the trials take in turn (`trial_layout`; a task name is
     its own scene) instead of the task's own alone. `scenes`: a scene group (the module
-    docstring); with a scene count, `successes` are split evenly over the scenes."""
+    docstring); with a scene count, `successes` are split evenly over the scenes. `command`
+    (the CLI line) is kept in the manifest's ``commands``, so the directory says how to make
+    it again."""
     if capture not in CAPTURE_MODES:
         raise UserError(f"capture must be one of {CAPTURE_MODES}, not {capture!r}")
     params = {"base_seed": base_seed, "region": region, "capture": capture}
@@ -212,6 +217,9 @@ def collect(
             f"{output_dir} was collected with {writer.manifest['collect']}, not {params}; "
             "use the same parameters to resume, or another --output_dir"
         )
+    if command and command not in writer.manifest.setdefault("commands", []):
+        writer.manifest["commands"].append(command)
+        writer.write()
     if scenes.count is not None and successes != scenes.count * scenes.per_scene:
         raise UserError(
             f"{successes} successes are not {scenes.per_scene} in each of {scenes.count} scenes"
@@ -374,6 +382,8 @@ def main(argv=None) -> int:
         num_capture_poses=args.num_capture_poses,
         layouts=tuple(args.layouts),
         scenes=scenes,
+        command="python -m n2m_drake.n2m.data.collect "
+        + shlex.join(map(str, sys.argv[1:] if argv is None else argv)),
     )
     print(
         f"{args.task}/{policy.label()}: {stats['successes']} successes in {stats['attempts']} "
