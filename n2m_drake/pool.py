@@ -195,6 +195,8 @@ def run_pool(
             quota = None if max_tasks_per_worker is None else workers * max_tasks_per_worker
             while _run_generation(fn, next_task, on_result, stop, workers, initializer, quota):
                 pass  # the quota was spent and tasks may remain: a fresh pool takes them
+        except StopSignalError:
+            raise
         except Exception:
             # A stop signal that came with the failure wins: the signal sent to a process group
             # also kills its workers, and the broken pool must not be retried as a lost worker

@@ -9,6 +9,7 @@ import pytest
 
 from n2m_drake.cli import StopSignalError, UserError
 from n2m_drake.experiments import study, study_train
+from n2m_drake.n2m.inference import INFERENCE_VERSION
 from n2m_drake.n2m.train_config import parse_args as parse_train_args
 
 
@@ -245,19 +246,6 @@ def test_train_cli_accepts_no_viewpoint_augmentation():
     assert args.num_viewpoints == 0
 
 
-def test_values_selects_the_runs_and_keeps_finished_ones(tmp_path):
-    runs = study.variants("viewpoints", 1, False)
-    assert [v.value for v in runs if study.selected(v, ["0", "100"], tmp_path)] == ["0", "100"]
-    assert all(study.selected(v, None, tmp_path) for v in runs)
-    # A finished training of a value not named stays in the results.
-    (tmp_path / "checkpoints").mkdir()
-    (tmp_path / "checkpoints" / "viewpoints_30.metrics.json").write_text("{}")
-    assert [v.value for v in runs if study.selected(v, ["0"], tmp_path)] == ["0", "30"]
-    study.check_values("viewpoints", ["0", "1000"])
-    with pytest.raises(UserError, match="--values: 50 not among --study viewpoints"):
-        study.check_values("viewpoints", ["50", "0"])
-
-
 def _fake_training(commands):
     def train(cmd, **kw):
         commands.append(cmd)
@@ -273,7 +261,7 @@ def _fake_training(commands):
 def _trials_file(path, checkpoint, successes, trials=1):
     path.parent.mkdir(parents=True, exist_ok=True)
     params = {"task": "pick", "policy": "artifacts/policies/pick/cnn.pt", "seed": 1000,
-              "checkpoint": str(checkpoint), "n2m_inference": study.INFERENCE_VERSION}  # fmt: skip
+              "checkpoint": str(checkpoint), "n2m_inference": INFERENCE_VERSION}  # fmt: skip
     summary = {"n2m": {"success_rate": successes / trials, "successes": successes,
                        "trials": trials, "trial_errors": 0}}  # fmt: skip
     path.write_text(json.dumps({**params, "params": params, "summary": summary, "trials": []}))
@@ -301,8 +289,10 @@ def test_a_run_of_the_same_recipe_is_copied_from_another_study(tmp_path, rollout
     assert "--encoder" in stamp["train_argv"]  # its own flags, for the next run's check
     trials = json.loads((second / "reposition" / "encoder_point_bert.json").read_text())
     assert trials["params"]["checkpoint"] == f"{copied}.pt" == trials["checkpoint"]
-    # The "off" run is another recipe (no positional augmentation): nothing else was copied.
-    assert not (second / "checkpoints" / "encoder_pointnet.study.json").read_text().count("reused")
+    # PointNet is another recipe: trained (above), not copied.
+    assert "reused_from" not in json.loads(
+        (second / "checkpoints" / "encoder_pointnet.study.json").read_text()
+    )
 
 
 def test_a_finished_run_without_its_checkpoint_keeps_its_trials(tmp_path, rollout_factory,
@@ -315,12 +305,14 @@ def test_a_finished_run_without_its_checkpoint_keeps_its_trials(tmp_path, rollou
     # A fresh clone: the study's checkpoints (not committed) are gone, their trials are kept.
     for name in ("on", "off"):
         (out / "checkpoints" / f"positional_{name}.pt").unlink()
-    _trials_file(out / "reposition" / "positional_on.json", "x.pt", 0)
+    _trials_file(out / "reposition" / "positional_on.json",
+                 out / "checkpoints" / "positional_on.pt", 0)  # fmt: skip
+    _trials_file(out / "reposition" / "positional_off.json", "another.pt", 0)  # not its own
     calls.clear()
     assert study.main(_argv("positional", tmp_path / "data", out)) == 0
     on, off = json.loads((out / "results.json").read_text())["runs"]
     assert on["success_rate"] == 0.0 and "eval_error" not in on  # read back, not rerun
-    assert "positional_off.pt is missing" in off["eval_error"]  # its trials are not in a file
+    assert "positional_off.pt is missing" in off["eval_error"]  # no trials of its own
     assert calls == [(["oracle", "reachability"], "baselines.json")]
 
 
@@ -346,3 +338,48 @@ def test_a_finished_run_is_checked_against_the_rollouts_it_was_trained_on(
     (data / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(UserError, match="other rollouts than positional_on"):
         study.main(_argv("positional", data, out))
+
+
+def test_values_trains_only_those_named_and_keeps_finished_others(tmp_path, rollout_factory,
+                                                                 monkeypatch):  # fmt: skip
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    out, commands, calls = tmp_path / "out", [], []
+    monkeypatch.setattr(study_train.subprocess, "run", _fake_training(commands))
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition(calls))
+    assert study.main(_argv("positional", tmp_path / "data", out, "--values", "off")) == 0
+    assert [c[c.index("--copy_to") + 1].split("/")[-1] for c in commands] == ["positional_off.pt"]
+    result = json.loads((out / "results.json").read_text())
+    assert [r["variant"] for r in result["runs"]] == ["positional_off"]  # "on": not run yet
+    assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
+    # "off" is finished and its trials are in their file: read back, nothing run for it.
+    _trials_file(out / "reposition" / "positional_off.json",
+                 out / "checkpoints" / "positional_off.pt", 0)  # fmt: skip
+    calls.clear()
+    assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    assert [(r["value"], r["success_rate"]) for r in runs] == [("on", 1.0), ("off", 0.0)]
+    assert [name for _, name in calls] == ["baselines.json", "positional_on.json"]
+    assert len(commands) == 2  # each trained once
+    with pytest.raises(UserError, match="--values: 1000 not among the values of this"):
+        study.main(_argv("viewpoints", tmp_path / "data", out, "--values", "1000"))  # --quick
+
+
+def test_reuse_skips_what_this_study_could_not_judge(tmp_path, rollout_factory, monkeypatch):
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    source, commands = tmp_path / "positional", []
+    monkeypatch.setattr(study_train.subprocess, "run", _fake_training(commands))
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    assert study.main(_argv("positional", tmp_path / "data", source)) == 0
+    on = source / "checkpoints" / "positional_on.pt"
+    _trials_file(source / "reposition" / "positional_on.json", on, 1, trials=2)  # > --trials
+    argv = _argv("encoder", tmp_path / "data", tmp_path / "b", "--reuse", str(source))
+    assert study.main(argv) == 0
+    assert (tmp_path / "b" / "checkpoints" / "encoder_point_bert.pt").is_file()  # copied
+    assert not (tmp_path / "b" / "reposition" / "encoder_point_bert.json").exists()  # not these
+    # Without its checkpoint, a source whose trials do not fit this study is trained again.
+    on.unlink()
+    commands.clear()
+    argv = _argv("encoder", tmp_path / "data", tmp_path / "c", "--reuse", str(source))
+    assert study.main(argv) == 0
+    trained = [c[c.index("--copy_to") + 1].split("/")[-1] for c in commands]
+    assert trained == ["encoder_point_bert.pt", "encoder_pointnet.pt"]

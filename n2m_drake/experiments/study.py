@@ -58,9 +58,10 @@ finished variant's figures are read back from its trials, and a variant whose tr
 unfinished is an ``eval_error`` that says how to train it again. ``--reuse STUDY_DIR …`` copies
 a variant that another study already ran with the same recipe (every n2m.train setting but the
 output folder: the ablations' default run is one run) with its trials, instead of training it
-again. ``--values`` trains only the values named (in the study's order; e.g. ``--values 0 100`` for
-the two ends of a long ablation first); variants of other values whose training already
-finished stay in the results. ``--quick``: the first two values, one seed, a training of a few
+again. ``--values`` trains and judges only the values named (in the study's order; e.g.
+``--values 0 300``: no augmentation and the default, before the rest of the sweep); variants of
+other values whose training and trials are both finished stay in the results (read back,
+nothing run). ``--quick``: the first two values, one seed, a training of a few
 steps and one trial each (CI).
 """
 
@@ -89,18 +90,17 @@ from n2m_drake.experiments.study_spec import (
     Variant,
     check_values,
     evaluation_scenes,
-    selected,
     studies,
     variants,
 )
 from n2m_drake.experiments.study_train import (
     budget_cut,
-    timeout_s,
-    train_argv,
+    check_stamp,
+    data_changed,
+    finished_summary,
     train_variant,
 )
 from n2m_drake.n2m.data.rollouts import fingerprint, read_manifest
-from n2m_drake.n2m.inference import INFERENCE_VERSION
 from n2m_drake.paths import shipped_policy
 from n2m_drake.runs import write_atomic, write_json
 from n2m_drake.tasks import task_names
@@ -153,7 +153,7 @@ def _evaluate(
     checkpoint = args.output_dir / "checkpoints" / f"{variant.name}.pt"
     output = args.output_dir / "reposition" / f"{variant.name}.json"
     if not checkpoint.is_file():  # study checkpoints are not committed: a fresh clone lacks them
-        summary = finished_summary(output, trials, scene)
+        summary = finished_summary(output, trials, scene, checkpoint)
         if summary is None:
             return row | {
                 "eval_error": f"{checkpoint} is missing and its {trials} trials are not all in "
@@ -172,21 +172,20 @@ def _evaluate(
     return row | _run_row(result["summary"]["n2m"], metrics)
 
 
-def finished_summary(output: Path, trials: int, scene: dict) -> dict | None:
-    """The N2M summary of a finished evaluation in `output`: all `trials` trials, none a trial
-    error, in the study's scenes (`scene`) and by the current inference; else None."""
-    result = load_json(output) or {}
-    params = result.get("params", {})
-    summary = result.get("summary", {}).get("n2m")
-    if (
-        not summary
-        or summary["trials"] != trials
-        or summary.get("trial_errors", 0)
-        or params.get("n2m_inference") != INFERENCE_VERSION
-        or any(params.get(k) != v for k, v in scene.items())
-    ):
+def _finished_row(variant: Variant, args, trials: int, scene: dict, data: dict) -> dict | None:
+    """The row of a variant this run does not train (not among ``--values``): its figures
+    when its training and its trials are both finished, else None (it is left out)."""
+    checkpoint = args.output_dir / "checkpoints" / f"{variant.name}.pt"
+    metrics = load_json(checkpoint.with_suffix(".metrics.json"))
+    output = args.output_dir / "reposition" / f"{variant.name}.json"
+    summary = finished_summary(output, trials, scene, checkpoint)
+    if metrics is None or summary is None:
         return None
-    return summary
+    stored = load_json(checkpoint.with_suffix(".study.json")) or {}
+    if data_changed(variant.name, stored.get("data"), data):
+        metrics = metrics | {"recaptured": True}
+    row = {"variant": variant.name, "value": variant.value, "seed": variant.seed}
+    return row | _run_row(summary, metrics)
 
 
 def _run_row(summary: dict, metrics: dict) -> dict:
@@ -211,9 +210,11 @@ def run(args, command: str) -> dict:
     spec = studies(args.pretrained)[args.study]
     policy = args.policy or shipped_policy(args.task)
     planned = variants(args.study, args.seeds, args.quick, args.pretrained)
-    check_values(args.study, args.values)
+    check_values(args.study, args.values, planned)
+    manifest = read_manifest(args.data)
+    data = fingerprint(manifest)
     for variant in planned:  # every refusal (flags, a changed earlier run) before any work
-        timeout_s(train_argv(variant, args, out_dir / "train" / variant.name))
+        check_stamp(variant, args, out_dir, data)
     scenes = evaluation_scenes(args.study, args.data, args.quick)
     common = {
         "workers": args.workers,
@@ -228,8 +229,6 @@ def run(args, command: str) -> dict:
     )  # fmt: skip
     # What every N2M column of the study is judged in (the baselines' scenes and policy).
     scene = {key: baselines["params"].get(key) for key in SCENE_KEYS}
-    manifest = read_manifest(args.data)
-    data = fingerprint(manifest)
     result = {
         "command": command,
         "study": args.study,
@@ -249,10 +248,14 @@ def run(args, command: str) -> dict:
         "runs": [],
     }
     for variant in planned:
-        if not selected(variant, args.values, out_dir):
-            continue
-        metrics = train_variant(variant, args, out_dir, scene, data)
-        result["runs"].append(_evaluate(variant, metrics, args, policy, trials, common, scene))
+        if args.values is None or variant.value in args.values:
+            metrics = train_variant(variant, args, out_dir, trials, scene, data)
+            row = _evaluate(variant, metrics, args, policy, trials, common, scene)
+        else:
+            row = _finished_row(variant, args, trials, scene, data)
+            if row is None:
+                continue
+        result["runs"].append(row)
         result["aggregate"] = aggregate(args.study, result["runs"], baselines)
         write_json(out_dir / "results.json", result)
     write_atomic(out_dir / "table.md", ("\n".join(table(result)) + "\n").encode())

@@ -89,22 +89,14 @@ def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None)
     ]
 
 
-def selected(variant: Variant, values: list[str] | None, out_dir: Path) -> bool:
-    """Whether this run trains and judges `variant`: every variant without ``--values``; else
-    those of the values named, and those of other values whose training already finished
-    (their figures stay in the results)."""
-    if values is None or variant.value in values:
-        return True
-    return (out_dir / "checkpoints" / f"{variant.name}.metrics.json").is_file()
-
-
-def check_values(study: str, values: list[str] | None) -> None:
-    """Refuses a ``--values`` entry that is not one of the study's values."""
-    known = studies(None)[study].values
+def check_values(study: str, values: list[str] | None, planned: list[Variant]) -> None:
+    """Refuses a ``--values`` entry that is not one of the planned variants' values (the
+    study's, or with ``--quick`` its first two)."""
+    known = list(dict.fromkeys(v.value for v in planned))
     unknown = [v for v in values or () if v not in known]
     if unknown:
         raise UserError(
-            f"--values: {', '.join(unknown)} not among --study {study}'s values "
+            f"--values: {', '.join(unknown)} not among the values of this --study {study} run "
             f"({', '.join(known)})"
         )
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from n2m_drake.cli import StopSignalError, UserError
 from n2m_drake.experiments.n2m_tables import load_json
 from n2m_drake.experiments.study_spec import Variant, studies
+from n2m_drake.n2m.inference import INFERENCE_VERSION
 from n2m_drake.n2m.train_config import budget_minutes
 from n2m_drake.n2m.train_config import parse_args as parse_train_args
 from n2m_drake.runs import write_atomic, write_json
@@ -65,30 +66,75 @@ def _run_dirs(train_dir: Path) -> list[Path]:
     return sorted(runs, key=lambda p: p.stat().st_mtime)
 
 
+#: n2m.train settings that are paths: compared as resolved paths (``./x`` is ``x``).
+PATH_SETTINGS = ("data", "pretrained")
+
+
 def recipe(argv: list[str]) -> dict:
     """What a run of these n2m.train flags is: every setting n2m.train reads from them (its
-    defaults filled in, so ``--encoder point_bert`` is the run without the flag) but
-    ``--output_dir``, which says where the run lives. Two variants of one recipe are the same
-    training run."""
+    defaults filled in, so ``--encoder point_bert`` is the run without the flag; paths
+    resolved) but ``--output_dir``, which says where the run lives. Two variants of one recipe
+    are the same training run."""
     settings = vars(parse_train_args(argv))
     settings.pop("output_dir", None)
+    for key in PATH_SETTINGS:
+        if settings.get(key):
+            settings[key] = str(Path(settings[key]).resolve())
     return settings
 
 
+def finished_summary(output: Path, trials: int, scene: dict, checkpoint: Path) -> dict | None:
+    """The N2M summary of a finished evaluation in `output`: all `trials` trials of
+    `checkpoint`, none a trial error, in the study's scenes (`scene`) and by the current
+    inference; else None."""
+    result = load_json(output) or {}
+    params = result.get("params", {})
+    summary = result.get("summary", {}).get("n2m")
+    if (
+        not summary
+        or summary["trials"] != trials
+        or summary.get("trial_errors", 0)
+        or params.get("checkpoint") != str(checkpoint)
+        or params.get("n2m_inference") != INFERENCE_VERSION
+        or any(params.get(k) != v for k, v in scene.items())
+    ):
+        return None
+    return summary
+
+
+def _copy_trials(source: Path, target: Path, checkpoint: Path, trials: int, scene: dict) -> bool:
+    """Copies the closed-loop trials file `source` to `target` as trials of `checkpoint` (the
+    same bytes under another name) when they were run in `scene` and are at most `trials`;
+    whether it did (a `target` already there is kept)."""
+    result = load_json(source)
+    params = (result or {}).get("params", {})
+    done = ((result or {}).get("summary", {}).get("n2m") or {}).get("trials", trials + 1)
+    if target.exists() or done > trials or any(params.get(k) != v for k, v in scene.items()):
+        return False
+    for entry in (result, params):
+        entry["checkpoint"] = str(checkpoint)
+    write_json(target, result)
+    return True
+
+
 def reuse_variant(
-    variant: Variant, fresh: list[str], out_dir: Path, sources, scene: dict, data: dict | None
-):
+    variant: Variant, fresh: list[str], out_dir: Path, sources, trials: int, scene: dict,
+    data: dict | None,
+) -> dict | None:  # fmt: skip
     """Copies a finished run of the same recipe as `fresh` from another study's folder
     (`sources`, searched in order) instead of training it again: its metrics and config, its
     checkpoint while it is still there (study checkpoints are not committed), and its
     closed-loop trials when they were run in the same scenes (`scene`: the `SCENE_KEYS` of this
-    study's trials) — their checkpoint is the same file, renamed. Returns the metrics, or None
-    when no run matches (a run on other rollouts, by `data`, does not)."""
+    study's trials; at most `trials` of them) — their checkpoint is the same file, renamed. A
+    source without its checkpoint is used only when its trials are all there. Returns the
+    metrics (``recaptured`` as in `train_variant`), or None when no run matches (a run on other
+    rollouts, by `data`, does not)."""
     wanted = recipe(fresh)
     for source in map(Path, sources):
         for stamp in sorted((source / "checkpoints").glob("*.study.json")):
             name = stamp.name.removesuffix(".study.json")
-            metrics = load_json(source / "checkpoints" / f"{name}.metrics.json")
+            origin = source / "checkpoints" / name
+            metrics = load_json(Path(f"{origin}.metrics.json"))
             stored = load_json(stamp) or {}
             try:
                 same = metrics is not None and recipe(stored.get("train_argv", [])) == wanted
@@ -97,39 +143,47 @@ def reuse_variant(
             theirs = (stored.get("data") or {}).get("outcomes")
             if not same or (data and theirs and theirs != data["outcomes"]):
                 continue
+            has_checkpoint = Path(f"{origin}.pt").is_file()
+            their_trials = source / "reposition" / f"{name}.json"
+            if not has_checkpoint and not finished_summary(
+                their_trials, trials, scene, Path(f"{origin}.pt")
+            ):
+                continue  # neither a checkpoint to judge nor its judgement: train instead
+            if theirs is None:
+                print(f"[study] {variant.name}: {origin} did not record its rollouts; its "
+                      f"--data is the same path", flush=True)  # fmt: skip
             here = out_dir / "checkpoints" / variant.name
-            origin = str(source / "checkpoints" / name)
             write_json(
                 Path(f"{here}.study.json"),
-                {"train_argv": fresh, "data": stored.get("data"), "reused_from": origin},
+                {"train_argv": fresh, "data": stored.get("data"), "reused_from": str(origin)},
             )
             for suffix in (".pt", ".config.json"):
-                if Path(origin + suffix).is_file():
-                    write_atomic(f"{here}{suffix}", Path(origin + suffix).read_bytes())
-            trials = load_json(source / "reposition" / f"{name}.json")
+                if Path(f"{origin}{suffix}").is_file():
+                    write_atomic(f"{here}{suffix}", Path(f"{origin}{suffix}").read_bytes())
             target = out_dir / "reposition" / f"{variant.name}.json"
-            params = (trials or {}).get("params", {})
-            if trials and not target.exists() and all(params.get(k) == v for k, v in scene.items()):
-                for entry in (trials, params):
-                    entry["checkpoint"] = f"{here}.pt"
-                write_json(target, trials)
+            _copy_trials(their_trials, target, Path(f"{here}.pt"), trials, scene)
             write_json(Path(f"{here}.metrics.json"), metrics)  # last: the run is finished
             print(f"[study] {variant.name}: the same run as {origin}, copied", flush=True)
+            if data_changed(variant.name, stored.get("data"), data):
+                return metrics | {"recaptured": True}
             return metrics
+    if sources:
+        print(f"[study] {variant.name}: no run of its recipe in --reuse; training", flush=True)
     return None
 
 
 def data_changed(name: str, stored: dict | None, data: dict | None) -> bool:
     """Whether a variant trained on `stored` (its collection's `fingerprint`, None when not
     recorded) is now given `data` with the same rollouts captured anew (True: its figures are
-    of the earlier captures); other rollouts are refused."""
+    of the earlier captures); other rollouts are refused (the fingerprint covers every rollout
+    of the collection: one extended since is other rollouts too)."""
     if not stored or not data:
         return False
     if stored["outcomes"] != data["outcomes"]:
         raise UserError(
             f"--data holds other rollouts than {name} was trained on ({stored['rollouts']} "
-            f"then, {data['rollouts']} now); collect them again with the same command, or use "
-            "another --output_dir"
+            f"then, {data['rollouts']} now: recollected differently or extended); use the "
+            "collection it was trained on, or another --output_dir"
         )
     if stored["captures"] != data["captures"]:
         print(f"[study] {name}: the rollouts were captured anew since it was trained", flush=True)
@@ -137,29 +191,41 @@ def data_changed(name: str, stored: dict | None, data: dict | None) -> bool:
     return False
 
 
+def check_stamp(variant: Variant, args, out_dir: Path, data: dict | None) -> None:
+    """Refuses, before any work, a variant of `out_dir` trained with other flags or on other
+    rollouts than this run would use (`data_changed`)."""
+    fresh = train_argv(variant, args, out_dir / "train" / variant.name)
+    timeout_s(fresh)  # flags n2m.train would refuse
+    stored = load_json(out_dir / "checkpoints" / f"{variant.name}.study.json")
+    if stored is None:
+        return
+    if stored.get("train_argv") != fresh:
+        raise UserError(
+            f"--output_dir {out_dir}: {variant.name} was trained with other flags "
+            f"({shlex.join(stored.get('train_argv', []))}); use another --output_dir"
+        )
+    data_changed(variant.name, stored.get("data"), data)
+
+
 def train_variant(
-    variant: Variant, args, out_dir: Path, scene: dict | None = None, data: dict | None = None
+    variant: Variant, args, out_dir: Path, trials: int, scene: dict, data: dict | None
 ) -> dict:
-    """Trains (or resumes, or copies from ``args.reuse``: `reuse_variant`, judged in `scene`)
-    one variant on the collection of fingerprint `data`; its checkpoint's metrics (with
+    """Trains (or resumes, or copies from ``args.reuse``: `reuse_variant`) one variant on the
+    collection of fingerprint `data` (`check_stamp` has passed); its checkpoint's metrics (with
     ``recaptured`` when the collection was captured anew since: `data_changed`), or
-    ``{"train_error": …}``."""
+    ``{"train_error": …}``. `trials`, `scene`: what its closed-loop judgement will be."""
     checkpoint = out_dir / "checkpoints" / f"{variant.name}.pt"
     train_dir = out_dir / "train" / variant.name
     fresh = train_argv(variant, args, train_dir)
     stamp = checkpoint.with_suffix(".study.json")
     stored = load_json(stamp)
-    if stored is not None and stored.get("train_argv") != fresh:
-        raise UserError(
-            f"--output_dir {out_dir}: {variant.name} was trained with other flags "
-            f"({shlex.join(stored.get('train_argv', []))}); use another --output_dir"
-        )
-    recaptured = data_changed(variant.name, (stored or {}).get("data"), data)
     metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     if metrics is not None:
-        return metrics | {"recaptured": True} if recaptured else metrics
+        if data_changed(variant.name, (stored or {}).get("data"), data):
+            return metrics | {"recaptured": True}
+        return metrics
     if args.reuse and not _run_dirs(train_dir):
-        metrics = reuse_variant(variant, fresh, out_dir, args.reuse, scene or {}, data)
+        metrics = reuse_variant(variant, fresh, out_dir, args.reuse, trials, scene, data)
         if metrics is not None:
             return metrics
     write_json(stamp, {"train_argv": fresh, "data": data})
