@@ -11,6 +11,7 @@ from n2m_drake.cli import StopSignalError, UserError
 from n2m_drake.experiments import study, study_train
 from n2m_drake.n2m.inference import INFERENCE_VERSION
 from n2m_drake.n2m.train_config import parse_args as parse_train_args
+from n2m_drake.paths import shipped_policy
 
 
 def test_data_efficiency_trains_every_count_with_every_seed():
@@ -105,7 +106,8 @@ def _fake_reposition(calls):
         calls.append((predictors, kw["output"].name))
         summary = {p: {"success_rate": 1.0, "successes": trials, "trials": trials}
                    for p in predictors}  # fmt: skip
-        return {"summary": summary, "params": {"task": task, "policy": policy, "seed": seed}}
+        params = study.reposition.scene_params(task, policy, seed, scenes=kw.get("scenes"))
+        return {"summary": summary, "params": params}
 
     return run
 
@@ -260,8 +262,8 @@ def _fake_training(commands):
 
 def _trials_file(path, checkpoint, successes, trials=1):
     path.parent.mkdir(parents=True, exist_ok=True)
-    params = {"task": "pick", "policy": "artifacts/policies/pick/cnn.pt", "seed": 1000,
-              "checkpoint": str(checkpoint), "n2m_inference": INFERENCE_VERSION}  # fmt: skip
+    params = study.reposition.scene_params("pick", shipped_policy("pick"), 1000) | {
+        "checkpoint": str(checkpoint), "n2m_inference": INFERENCE_VERSION}  # fmt: skip
     summary = {"n2m": {"success_rate": successes / trials, "successes": successes,
                        "trials": trials, "trial_errors": 0}}  # fmt: skip
     path.write_text(json.dumps({**params, "params": params, "summary": summary, "trials": []}))
@@ -277,9 +279,18 @@ def test_a_run_of_the_same_recipe_is_copied_from_another_study(tmp_path, rollout
     assert study.main(_argv("positional", tmp_path / "data", first)) == 0
     _trials_file(first / "reposition" / "positional_on.json",
                  first / "checkpoints" / "positional_on.pt", 0)  # fmt: skip
+    # Baselines: the first source whose trials are of the same scenes is copied.
+    other = tmp_path / "other_seed"
+    _trials_file(other / "reposition" / "baselines.json", "", 1)
+    stale = json.loads((other / "reposition" / "baselines.json").read_text())
+    stale["params"]["seed"] = 7
+    (other / "reposition" / "baselines.json").write_text(json.dumps(stale))
+    _trials_file(first / "reposition" / "baselines.json", "", 1)
     commands.clear()
-    argv = _argv("encoder", tmp_path / "data", second, "--reuse", str(first))
+    argv = _argv("encoder", tmp_path / "data", second, "--reuse", str(other), str(first))
     assert study.main(argv) == 0
+    copied = json.loads((second / "reposition" / "baselines.json").read_text())
+    assert copied == json.loads((first / "reposition" / "baselines.json").read_text())
     # "point_bert" is the default encoder: the positional study's "on" run, not trained again.
     assert [c[c.index("--copy_to") + 1].split("/")[-1] for c in commands] == ["encoder_pointnet.pt"]
     copied = second / "checkpoints" / "encoder_point_bert"

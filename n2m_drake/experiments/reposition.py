@@ -105,6 +105,24 @@ def _digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
+def scene_params(
+    task_name: str, policy: str, seed: int, layout: str | None = None,
+    scenes: SceneGroup | None = None,
+) -> dict:  # fmt: skip
+    """The parameters that fix every trial's scene (`SCENE_KEYS`): a file of trials with
+    others holds other scenes. The policy is named by its path and its contents' digest (a
+    retrained policy at the same path is another one)."""
+    layout = None if layout == task_name else layout
+    params = {"task": task_name, "policy": policy, "seed": seed, "navigation": NAVIGATION_RULE}
+    if layout:
+        params["layout"] = layout
+    if scenes is not None and scenes != SceneGroup():
+        params["scenes"] = scenes.params()
+    if policy != "expert":
+        params["policy_sha256"] = _digest(repo_path(policy))
+    return params
+
+
 def run(
     task_name: str,
     predictors: list[str],
@@ -152,24 +170,15 @@ def run(
         except ValueError as e:
             raise UserError(f"--mobipi_demos: {e}") from None
     params = {
-        "task": task_name,
-        "policy": policy,
         "predictors": list(predictors),
-        "seed": seed,
         "checkpoint": checkpoint or shipped_n2m_checkpoint(task_name),
-        "navigation": NAVIGATION_RULE,
+        **scene_params(task_name, policy, seed, layout, scenes),
     }
-    if layout:
-        params["layout"] = layout
-    if scenes != SceneGroup():
-        params["scenes"] = scenes.params()
-    # The files' contents, not only their paths: a retrained checkpoint or policy at the same
-    # path must not resume (and silently keep) trials of the old one.
+    # The files' contents, not only their paths: a retrained checkpoint at the same path must
+    # not resume (and silently keep) trials of the old one.
     if "n2m" in predictors:
         params["checkpoint_sha256"] = _digest(repo_path(params["checkpoint"]))
         params["n2m_inference"] = INFERENCE_VERSION
-    if spec.kind == "learned":
-        params["policy_sha256"] = _digest(repo_path(policy))
     if "mobipi" in predictors:
         params["mobipi_demos"] = demos
         params["mobipi_demos_sha256"] = _digest(repo_path(demos) / "manifest.json")

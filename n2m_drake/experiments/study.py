@@ -58,7 +58,8 @@ finished variant's figures are read back from its trials, and a variant whose tr
 unfinished is an ``eval_error`` that says how to train it again. ``--reuse STUDY_DIR …`` copies
 a variant that another study already ran with the same recipe (every n2m.train setting but the
 output folder: the ablations' default run is one run) with its trials, instead of training it
-again. ``--values`` trains and judges only the values named (in the study's order; e.g.
+again, and the Oracle and Reachability trials when they are of the same scenes.
+``--values`` trains and judges only the values named (in the study's order; e.g.
 ``--values 0 300``: no augmentation and the default, before the rest of the sweep); variants of
 other values whose training and trials are both finished stay in the results (read back,
 nothing run). ``--quick``: the first two values, one seed, a training of a few
@@ -98,6 +99,7 @@ from n2m_drake.experiments.study_train import (
     check_stamp,
     data_changed,
     finished_summary,
+    reuse_baselines,
     train_variant,
 )
 from n2m_drake.n2m.data.rollouts import fingerprint, read_manifest
@@ -223,12 +225,14 @@ def run(args, command: str) -> dict:
         "ray_address": args.ray_address,
         "scenes": scenes,
     }
+    # What every column of the study is judged in: its unseen scenes, its policy.
+    expected = reposition.scene_params(args.task, policy, reposition.DEFAULT_SEED, scenes=scenes)
+    scene = {key: expected.get(key) for key in SCENE_KEYS}
+    reuse_baselines(args.reuse, out_dir / "reposition" / "baselines.json", trials, scene)
     baselines = reposition.run(
         args.task, list(BASELINES), trials, reposition.DEFAULT_SEED, policy,
         output=out_dir / "reposition" / "baselines.json", **common,
     )  # fmt: skip
-    # What every N2M column of the study is judged in (the baselines' scenes and policy).
-    scene = {key: baselines["params"].get(key) for key in SCENE_KEYS}
     result = {
         "command": command,
         "study": args.study,

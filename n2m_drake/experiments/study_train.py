@@ -102,19 +102,35 @@ def finished_summary(output: Path, trials: int, scene: dict, checkpoint: Path) -
     return summary
 
 
-def _copy_trials(source: Path, target: Path, checkpoint: Path, trials: int, scene: dict) -> bool:
-    """Copies the closed-loop trials file `source` to `target` as trials of `checkpoint` (the
-    same bytes under another name) when they were run in `scene` and are at most `trials`;
-    whether it did (a `target` already there is kept)."""
+def copy_trials(
+    source: Path, target: Path, trials: int, scene: dict, checkpoint: Path | None = None
+) -> bool:
+    """Copies the closed-loop trials file `source` to `target` when they were run in `scene`
+    (`SCENE_KEYS`) and are at most `trials` (a study would refuse more), as trials of
+    `checkpoint` when given (the same bytes under another name); whether it did (a `target`
+    already there is kept)."""
     result = load_json(source)
-    params = (result or {}).get("params", {})
-    done = ((result or {}).get("summary", {}).get("n2m") or {}).get("trials", trials + 1)
-    if target.exists() or done > trials or any(params.get(k) != v for k, v in scene.items()):
+    if not result or target.exists():
         return False
-    for entry in (result, params):
-        entry["checkpoint"] = str(checkpoint)
+    params = result.get("params", {})
+    done = max((entry["trials"] for entry in result.get("summary", {}).values()), default=0)
+    if done > trials or any(params.get(k) != v for k, v in scene.items()):
+        return False
+    if checkpoint is not None:
+        for entry in (result, params):
+            entry["checkpoint"] = str(checkpoint)
     write_json(target, result)
     return True
+
+
+def reuse_baselines(sources, target: Path, trials: int, scene: dict) -> None:
+    """Copies the first of the `sources` studies' baseline trials that were run in `scene`
+    (the same unseen scenes and policy: the Oracle and Reachability columns are the same
+    trials) to `target`, when it does not exist yet; the study's reposition run resumes them."""
+    for source in map(Path, sources):
+        if copy_trials(source / "reposition" / "baselines.json", target, trials, scene):
+            print(f"[study] baselines: {source}'s, copied", flush=True)
+            return
 
 
 def reuse_variant(
@@ -161,7 +177,7 @@ def reuse_variant(
                 if Path(f"{origin}{suffix}").is_file():
                     write_atomic(f"{here}{suffix}", Path(f"{origin}{suffix}").read_bytes())
             target = out_dir / "reposition" / f"{variant.name}.json"
-            _copy_trials(their_trials, target, Path(f"{here}.pt"), trials, scene)
+            copy_trials(their_trials, target, trials, scene, Path(f"{here}.pt"))
             write_json(Path(f"{here}.metrics.json"), metrics)  # last: the run is finished
             print(f"[study] {variant.name}: the same run as {origin}, copied", flush=True)
             if data_changed(variant.name, stored.get("data"), data):
