@@ -97,7 +97,7 @@ from n2m_drake.experiments.study_spec import (
 from n2m_drake.experiments.study_train import (
     budget_cut,
     check_stamp,
-    data_changed,
+    checked_metrics,
     finished_summary,
     reuse_baselines,
     train_variant,
@@ -184,8 +184,7 @@ def _finished_row(variant: Variant, args, trials: int, scene: dict, data: dict) 
     if metrics is None or summary is None:
         return None
     stored = load_json(checkpoint.with_suffix(".study.json")) or {}
-    if data_changed(variant.name, stored.get("data"), data):
-        metrics = metrics | {"recaptured": True}
+    metrics = checked_metrics(variant.name, metrics, stored.get("data"), data)
     row = {"variant": variant.name, "value": variant.value, "seed": variant.seed}
     return row | _run_row(summary, metrics)
 

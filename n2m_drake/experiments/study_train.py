@@ -96,10 +96,15 @@ def finished_summary(output: Path, trials: int, scene: dict, checkpoint: Path) -
         or summary.get("trial_errors", 0)
         or params.get("checkpoint") != str(checkpoint)
         or params.get("n2m_inference") != INFERENCE_VERSION
-        or any(params.get(k) != v for k, v in scene.items())
+        or not _in_scene(params, scene)
     ):
         return None
     return summary
+
+
+def _in_scene(params: dict, scene: dict) -> bool:
+    """Whether trials of run parameters `params` were run in `scene` (its `SCENE_KEYS`)."""
+    return all(params.get(k) == v for k, v in scene.items())
 
 
 def copy_trials(
@@ -114,7 +119,7 @@ def copy_trials(
         return False
     params = result.get("params", {})
     done = max((entry["trials"] for entry in result.get("summary", {}).values()), default=0)
-    if done > trials or any(params.get(k) != v for k, v in scene.items()):
+    if done > trials or not _in_scene(params, scene):
         return False
     if checkpoint is not None:
         for entry in (result, params):
@@ -180,9 +185,7 @@ def reuse_variant(
             copy_trials(their_trials, target, trials, scene, Path(f"{here}.pt"))
             write_json(Path(f"{here}.metrics.json"), metrics)  # last: the run is finished
             print(f"[study] {variant.name}: the same run as {origin}, copied", flush=True)
-            if data_changed(variant.name, stored.get("data"), data):
-                return metrics | {"recaptured": True}
-            return metrics
+            return checked_metrics(variant.name, metrics, stored.get("data"), data)
     if sources:
         print(f"[study] {variant.name}: no run of its recipe in --reuse; training", flush=True)
     return None
@@ -205,6 +208,12 @@ def data_changed(name: str, stored: dict | None, data: dict | None) -> bool:
         print(f"[study] {name}: the rollouts were captured anew since it was trained", flush=True)
         return True
     return False
+
+
+def checked_metrics(name: str, metrics: dict, stored: dict | None, data: dict | None) -> dict:
+    """A finished variant's `metrics`, with ``recaptured`` when it was trained on `stored`
+    captures of the rollouts `data` now holds anew (`data_changed`, which refuses others)."""
+    return metrics | {"recaptured": True} if data_changed(name, stored, data) else metrics
 
 
 def check_stamp(variant: Variant, args, out_dir: Path, data: dict | None) -> None:
@@ -237,9 +246,7 @@ def train_variant(
     stored = load_json(stamp)
     metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     if metrics is not None:
-        if data_changed(variant.name, (stored or {}).get("data"), data):
-            return metrics | {"recaptured": True}
-        return metrics
+        return checked_metrics(variant.name, metrics, (stored or {}).get("data"), data)
     if args.reuse and not _run_dirs(train_dir):
         metrics = reuse_variant(variant, fresh, out_dir, args.reuse, trials, scene, data)
         if metrics is not None:
