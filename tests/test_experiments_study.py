@@ -366,7 +366,16 @@ def test_values_trains_only_those_named_and_keeps_finished_others(tmp_path, roll
     _trials_file(out / "reposition" / "positional_off.json",
                  out / "checkpoints" / "positional_off.pt", 0)  # fmt: skip
     calls.clear()
+    writes = []  # every results.json written holds "off", not only the last (an interruption)
+    real_write = study.write_json
+
+    def write(path, data):
+        writes.append([r["value"] for r in data["runs"]])
+        real_write(path, data)
+
+    monkeypatch.setattr(study, "write_json", write)
     assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
+    assert writes == [["on", "off"]]
     runs = json.loads((out / "results.json").read_text())["runs"]
     assert [(r["value"], r["success_rate"]) for r in runs] == [("on", 1.0), ("off", 0.0)]
     assert [name for _, name in calls] == ["baselines.json", "positional_on.json"]

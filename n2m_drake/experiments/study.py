@@ -250,15 +250,18 @@ def run(args, command: str) -> dict:
         "planned": [v.name for v in planned],
         "runs": [],
     }
-    for variant in planned:
-        if args.values is None or variant.value in args.values:
-            metrics = train_variant(variant, args, out_dir, trials, scene, data)
-            row = _evaluate(variant, metrics, args, policy, trials, common, scene)
-        else:
-            row = _finished_row(variant, args, trials, scene, data)
-            if row is None:
-                continue
-        result["runs"].append(row)
+    selected = [v for v in planned if args.values is None or v.value in args.values]
+    # Finished variants this run does not train are read back first, so every write of
+    # results.json holds them (an interrupted `--values` run keeps the earlier rows).
+    rows = {
+        v.name: row
+        for v in planned
+        if v not in selected and (row := _finished_row(v, args, trials, scene, data))
+    }
+    for variant in selected:
+        metrics = train_variant(variant, args, out_dir, trials, scene, data)
+        rows[variant.name] = _evaluate(variant, metrics, args, policy, trials, common, scene)
+        result["runs"] = [rows[v.name] for v in planned if v.name in rows]
         result["aggregate"] = aggregate(args.study, result["runs"], baselines)
         write_json(out_dir / "results.json", result)
     write_atomic(out_dir / "table.md", ("\n".join(table(result)) + "\n").encode())
