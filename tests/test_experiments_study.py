@@ -403,3 +403,25 @@ def test_reuse_skips_what_this_study_could_not_judge(tmp_path, rollout_factory, 
     assert study.main(argv) == 0
     trained = [c[c.index("--copy_to") + 1].split("/")[-1] for c in commands]
     assert trained == ["encoder_point_bert.pt", "encoder_pointnet.pt"]
+
+
+def test_every_results_write_keeps_the_finished_runs(tmp_path, rollout_factory, monkeypatch):
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    out, commands = tmp_path / "out", []
+    monkeypatch.setattr(study_train.subprocess, "run", _fake_training(commands))
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    assert study.main(_argv("positional", tmp_path / "data", out, "--values", "off")) == 0
+    _trials_file(out / "reposition" / "positional_off.json",
+                 out / "checkpoints" / "positional_off.pt", 0)  # fmt: skip
+    writes, real_write = [], study.write_json
+
+    def write(path, data):
+        writes.append([r["value"] for r in data["runs"]])
+        real_write(path, data)
+
+    monkeypatch.setattr(study, "write_json", write)
+    # The whole sweep: "on" is trained first; "off" (planned after it, finished) is in the
+    # results from the first write on, as it would be if the run were stopped after "on".
+    assert study.main(_argv("positional", tmp_path / "data", out)) == 0
+    assert writes == [["on", "off"], ["on", "off"]]
+    assert len(commands) == 2  # "off" is not trained again

@@ -175,8 +175,8 @@ def _evaluate(
 
 
 def _finished_row(variant: Variant, args, trials: int, scene: dict, data: dict) -> dict | None:
-    """The row of a variant this run does not train (not among ``--values``): its figures
-    when its training and its trials are both finished, else None (it is left out)."""
+    """A variant's row read back: its figures when its training and its trials are both
+    finished, else None (it is left out until it is run)."""
     checkpoint = args.output_dir / "checkpoints" / f"{variant.name}.pt"
     metrics = load_json(checkpoint.with_suffix(".metrics.json"))
     output = args.output_dir / "reposition" / f"{variant.name}.json"
@@ -251,13 +251,10 @@ def run(args, command: str) -> dict:
         "runs": [],
     }
     selected = [v for v in planned if args.values is None or v.value in args.values]
-    # Finished variants this run does not train are read back first, so every write of
-    # results.json holds them (an interrupted `--values` run keeps the earlier rows).
-    rows = {
-        v.name: row
-        for v in planned
-        if v not in selected and (row := _finished_row(v, args, trials, scene, data))
-    }
+    # Every finished variant is read back first, so each write of results.json holds them all
+    # (a run interrupted before it reaches a later finished variant keeps its row); a
+    # selected one is then judged again (resumed: nothing left to run) and its row replaced.
+    rows = {v.name: row for v in planned if (row := _finished_row(v, args, trials, scene, data))}
     for variant in selected:
         metrics = train_variant(variant, args, out_dir, trials, scene, data)
         rows[variant.name] = _evaluate(variant, metrics, args, policy, trials, common, scene)
