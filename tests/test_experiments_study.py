@@ -351,6 +351,18 @@ def test_a_finished_run_is_checked_against_the_rollouts_it_was_trained_on(
         study.main(_argv("positional", data, out))
 
 
+def _record_writes(monkeypatch):
+    """The values of the runs in every results.json the study writes, in order."""
+    writes, real_write = [], study.write_json
+
+    def write(path, data):
+        writes.append([r["value"] for r in data["runs"]])
+        real_write(path, data)
+
+    monkeypatch.setattr(study, "write_json", write)
+    return writes
+
+
 def test_values_trains_only_those_named_and_keeps_finished_others(tmp_path, rollout_factory,
                                                                  monkeypatch):  # fmt: skip
     rollout_factory(tmp_path / "data", 3, task="pick")
@@ -366,14 +378,7 @@ def test_values_trains_only_those_named_and_keeps_finished_others(tmp_path, roll
     _trials_file(out / "reposition" / "positional_off.json",
                  out / "checkpoints" / "positional_off.pt", 0)  # fmt: skip
     calls.clear()
-    writes = []  # every results.json written holds "off", not only the last (an interruption)
-    real_write = study.write_json
-
-    def write(path, data):
-        writes.append([r["value"] for r in data["runs"]])
-        real_write(path, data)
-
-    monkeypatch.setattr(study, "write_json", write)
+    writes = _record_writes(monkeypatch)  # each results.json holds "off", not only the last
     assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
     assert writes == [["on", "off"]]
     runs = json.loads((out / "results.json").read_text())["runs"]
@@ -413,13 +418,7 @@ def test_every_results_write_keeps_the_finished_runs(tmp_path, rollout_factory, 
     assert study.main(_argv("positional", tmp_path / "data", out, "--values", "off")) == 0
     _trials_file(out / "reposition" / "positional_off.json",
                  out / "checkpoints" / "positional_off.pt", 0)  # fmt: skip
-    writes, real_write = [], study.write_json
-
-    def write(path, data):
-        writes.append([r["value"] for r in data["runs"]])
-        real_write(path, data)
-
-    monkeypatch.setattr(study, "write_json", write)
+    writes = _record_writes(monkeypatch)
     # The whole sweep: "on" is trained first; "off" (planned after it, finished) is in the
     # results from the first write on, as it would be if the run were stopped after "on".
     assert study.main(_argv("positional", tmp_path / "data", out)) == 0
