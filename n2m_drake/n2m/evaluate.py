@@ -143,13 +143,23 @@ def evaluate(
     views: int = 10,
     seed: int = 0,
     num_draws: int = 1,
+    num_frames: int = 1,
+    frame_radius_m: float = InferenceConfig.frame_radius_m,
+    frame_yaw_deg: float = InferenceConfig.frame_yaw_deg,
 ) -> dict:
     """Held-out metrics from real head-camera captures at navigation poses, with the
     re-rendered input at the same poses beside them (see the module docstring)."""
     loaded = load_checkpoint(checkpoint)
     augment = _augment_config(loaded.extra)
     inference = N2MInference(
-        loaded.model, InferenceConfig.for_checkpoint(loaded.extra, num_draws=num_draws)
+        loaded.model,
+        InferenceConfig.for_checkpoint(
+            loaded.extra,
+            num_draws=num_draws,
+            num_frames=num_frames,
+            frame_radius_m=frame_radius_m,
+            frame_yaw_deg=frame_yaw_deg,
+        ),
     )
     manifest = read_manifest(data)
     successes = [e for e in manifest["rollouts"] if e["success"] and e.get("file")]
@@ -287,6 +297,9 @@ def evaluate(
         "mode_sigma_minor_m_median": med("mode_sigma_minor_m"),
         "mode_sigma_major_m_median": med("mode_sigma_major_m"),
         "num_draws": num_draws,
+        "num_frames": num_frames,
+        "frame_radius_m": frame_radius_m,
+        "frame_yaw_deg": frame_yaw_deg,
         "collision_free_fraction": float(np.mean([row["collision_free"] for row in rows])),
         "inference_ms_median": med("inference_ms"),
         "num_successful_rollouts": len(successes),
@@ -322,11 +335,32 @@ def main(argv=None) -> int:
         "--num_draws", type=positive_int, default=1,
         help="point draws per capture, their mixtures averaged (InferenceConfig.num_draws)",
     )  # fmt: skip
+    parser.add_argument(
+        "--num_frames", type=positive_int, default=1,
+        help="the draws also expressed in displaced base frames, predictions mapped back and "
+        "averaged (InferenceConfig.num_frames)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--frame_radius_m", type=float, default=InferenceConfig.frame_radius_m,
+        help="the displaced frames' distance from the base (InferenceConfig.frame_radius_m)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--frame_yaw_deg", type=float, default=InferenceConfig.frame_yaw_deg,
+        help="the displaced frames' yaw, alternately ± (InferenceConfig.frame_yaw_deg)",
+    )  # fmt: skip
     parser.add_argument("--output", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
     check_output_file(args.output)
     result = evaluate(
-        args.checkpoint, args.data, args.rollouts, args.views, args.seed, args.num_draws
+        args.checkpoint,
+        args.data,
+        args.rollouts,
+        args.views,
+        args.seed,
+        args.num_draws,
+        args.num_frames,
+        args.frame_radius_m,
+        args.frame_yaw_deg,
     )
     result["summary"]["command"] = "python -m n2m_drake.n2m.evaluate " + " ".join(
         sys.argv[1:] if argv is None else argv

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.optimize import linear_sum_assignment
 from torch import Tensor, nn
 
 POSE_DIM = 3
@@ -178,6 +179,48 @@ class GMMParams:
         eye = torch.eye(POSE_DIM, dtype=self.S.dtype, device=self.S.device)
         S = self.S + 2.0 * math.log(sigma_scale) * eye
         return GMMParams(self.log_weights, self.means, S, self.wrap_copies)
+
+    def in_frame(self, X_AB: Tensor) -> GMMParams:
+        """The mixtures, over poses of frame B, expressed in frame A: X_AB (B, 3) holds one
+        planar pose (x, y, θ) of B in A per batch member. Means map as poses
+        (μ_A = X_AB ∘ μ_B) and S as Σ does, S_A = J S J^T with J = diag(R(θ_AB), 1)
+        (orthogonal, so expm(J S J^T) = J expm(S) J^T); the weights do not change."""
+        with torch.no_grad(), _no_autocast(self.means.device):
+            X_AB = torch.as_tensor(X_AB, dtype=torch.float32, device=self.means.device)
+            c, s = torch.cos(X_AB[:, 2]), torch.sin(X_AB[:, 2])
+            J = torch.zeros(self.batch_size, POSE_DIM, POSE_DIM, device=self.means.device)
+            J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1], J[:, 2, 2] = c, -s, s, c, 1.0
+            J = J[:, None]  # (B, 1, 3, 3), one per member, for all K
+            means = self.means.float()
+            xy = (J[..., :2, :2] @ means[..., :2, None]).squeeze(-1) + X_AB[:, None, :2]
+            theta = means[..., 2:] + X_AB[:, None, 2:]
+            S = J @ self.S.float() @ J.transpose(-1, -2)
+            return GMMParams(
+                self.log_weights.float(), torch.cat([xy, theta], -1), S, self.wrap_copies
+            )
+
+    def aligned_to_first(self) -> GMMParams:
+        """The batch with each member's components permuted to match the first member's
+        (the assignment of least total squared distance between means, xy in m and wrapped θ
+        in rad), so that `average_over_batch` pairs like with like when the members are
+        views of one scene whose network outputs need not keep a mode's component index
+        (e.g. the same cloud presented rotated). One component: unchanged."""
+        if self.num_components == 1 or self.batch_size == 1:
+            return self
+        with torch.no_grad(), _no_autocast(self.means.device):
+            means = self.means.float()
+            d = means[:, None, :, :] - means[:1, :, None, :]  # (B, K first, K member, 3)
+            d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], dim=-1)
+            cost = (d**2).sum(-1).cpu().numpy()
+            perm = np.stack([linear_sum_assignment(c)[1] for c in cost])  # (B, K)
+            perm = torch.as_tensor(perm, dtype=torch.int64, device=self.means.device)
+            rows = torch.arange(self.batch_size, device=perm.device)[:, None]
+            return GMMParams(
+                self.log_weights[rows, perm],
+                self.means[rows, perm],
+                self.S[rows, perm],
+                self.wrap_copies,
+            )
 
     def average_over_batch(self) -> GMMParams:
         """The batch's B mixtures averaged, component by component, into a batch of one.

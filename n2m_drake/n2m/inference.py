@@ -43,6 +43,7 @@ import torch
 from n2m_drake.cpu import native_bf16, torch_threads
 from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
 from n2m_drake.n2m.gmm import GMMParams
+from n2m_drake.n2m.grouping import CloudGroups
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask, workspace_mask
@@ -78,6 +79,22 @@ class InferenceConfig:
         num_draws: point sets drawn from the same voxels and run as one batch, their mixtures
             averaged (1: one draw, the training-time input; the first draw is the same
             whatever `num_draws` is).
+        num_frames, frame_radius_m, frame_yaw_deg: test-time averaging over the frame. The
+            draws are also expressed in num_frames − 1 frames F_k displaced from B (`frames_B`:
+            origins on a circle of radius frame_radius_m, yaw alternately ±frame_yaw_deg),
+            and every prediction is mapped back to B before the mixtures are averaged
+            (components matched to the undisplaced one's: `GMMParams.in_frame`,
+            `aligned_to_first`). Training applies a random planar transform to every sample
+            (`AugmentConfig.rotation_half_range_deg`, `translation_radius_m`: ±30°, 0.3 m), so
+            displacements within it are in distribution; far outside it they are not (a
+            90° turn gives poses tens of cm off). The grouping is rigid-invariant and
+            computed once. 1: B only. A probe of whether the capture-shift residual is the
+            frame's doing: on 20 pick rollouts' scenes (325 shifted pairs, the 20-rollout
+            M = 300 checkpoint) the capture-shift median was 0.056 m with one frame and
+            0.054–0.056 m with 5 or 9 (0.15–0.2 m, ±15° or one of them zero), for 1.2–1.7×
+            the inference time, and 0.086 m with four 90° turns: the network is already
+            nearly consistent across small frame changes, so the move comes from what the
+            shifted camera sees, and the default is 1.
         crop_radius_m, crop_min_height_m: the workspace crop (`AugmentConfig`'s, which
             `for_checkpoint` copies): points farther from the base or lower are dropped first.
         num_threads: torch threads for the grouping and the network during a prediction
@@ -99,11 +116,16 @@ class InferenceConfig:
     bf16: bool = field(default_factory=native_bf16)
     seed: int = 0
     num_draws: int = 1
+    num_frames: int = 1
+    frame_radius_m: float = 0.15
+    frame_yaw_deg: float = 15.0
     crop_radius_m: float | None = None
     crop_min_height_m: float | None = None
     num_threads: int | None = 1
 
     def __post_init__(self) -> None:
+        if self.num_frames < 1:
+            raise ValueError(f"InferenceConfig.num_frames must be >= 1, got {self.num_frames}")
         if self.num_threads is not None and self.num_threads < 1:
             raise ValueError(
                 f"InferenceConfig.num_threads must be >= 1 or None, got {self.num_threads}"
@@ -164,6 +186,38 @@ def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
     if k >= n:
         return rng.choice(k, n, replace=False)
     return np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
+
+
+def frames_B(num_frames: int, radius_m: float, yaw_deg: float) -> np.ndarray:
+    """X_BF (num_frames, 3) of `InferenceConfig.num_frames`: B itself, then frames whose origins
+    are evenly spaced on the circle of `radius_m` about B's (the first on B's +x axis) and
+    whose yaws alternate +`yaw_deg`, −`yaw_deg`: with an even number (≥ 2) of displaced
+    frames the offsets sum to zero, so the set is centred on B."""
+    k = np.arange(num_frames - 1)
+    phi = 2.0 * np.pi * k / max(num_frames - 1, 1)
+    displaced = np.stack(
+        [radius_m * np.cos(phi), radius_m * np.sin(phi), np.radians(yaw_deg) * (1 - 2 * (k % 2))],
+        axis=-1,
+    )
+    return np.concatenate([np.zeros((1, 3)), displaced])
+
+
+def _in_frames(
+    points: np.ndarray, groups: CloudGroups, X_BF: np.ndarray
+) -> tuple[np.ndarray, CloudGroups, np.ndarray]:
+    """The (D, N, 6) draws, each expressed in every frame of X_BF (F, 3), frame-major:
+    (F·D, N, 6); the groups repeated (FPS and kNN depend only on distances), and the pose in
+    B of each member's frame (F·D, 3), which maps its prediction back."""
+    num_draws = len(points)
+    out = np.repeat(points[None], len(X_BF), axis=0)  # (F, D, N, 6)
+    for k, X_FB in enumerate(se2_inverse(X_BF)):
+        out[k, ..., :3] = se2_apply(X_FB, points[..., :3]).reshape(points[..., :3].shape)
+    members = torch.arange(len(X_BF) * num_draws) % num_draws
+    return (
+        out.reshape(len(X_BF) * num_draws, *points.shape[1:]),
+        groups.index(members),
+        np.repeat(X_BF, num_draws, axis=0).astype(np.float32),
+    )
 
 
 def _expm_symmetric(S: np.ndarray) -> np.ndarray:
@@ -305,9 +359,15 @@ class N2MInference:
             torch.inference_mode(),
             torch.autocast("cpu", torch.bfloat16, enabled=c.bf16),
         ):
-            params = self.model(torch.from_numpy(points), self.model.group(list(points)))
+            groups = self.model.group(list(points))
+            if c.num_frames > 1:
+                X_BF = frames_B(c.num_frames, c.frame_radius_m, c.frame_yaw_deg)
+                points, groups, X_BF = _in_frames(points, groups, X_BF)
+            params = self.model(torch.from_numpy(points), groups)
+        if c.num_frames > 1:
+            params = params.in_frame(torch.from_numpy(X_BF))
         if len(points) > 1:
-            params = params.average_over_batch()
+            params = params.aligned_to_first().average_over_batch()
         t2 = time.perf_counter()
         order = params.mode_order()[0].numpy()
         modes_W = se2_compose(X_WB, params.mode_means(order[None])[0].numpy().astype(np.float64))

@@ -232,3 +232,19 @@ def test_median_ci95_brackets_the_median_and_is_seeded():
     assert lo_g <= float(np.median(clustered)) <= hi_g
     assert hi_g - lo_g > 2 * (hi_i - lo_i)
     assert median_ci95(clustered, groups) == [lo_g, hi_g]
+
+
+def test_cli_passes_the_frame_averaging_settings(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_evaluate(checkpoint, data, *args):
+        seen["args"] = args
+        return {"summary": {}, "predictions": []}
+
+    monkeypatch.setattr(evaluate_module, "evaluate", fake_evaluate)
+    output = tmp_path / "eval.json"
+    argv = ["--checkpoint", "c.pt", "--data", "d", "--num_frames", "5", "--frame_radius_m", "0.2"]
+    assert evaluate_module.main([*argv, "--frame_yaw_deg", "10", "--output", str(output)]) == 0
+    # rollouts, views, seed, num_draws, num_frames, frame_radius_m, frame_yaw_deg
+    assert seen["args"] == ("val", 10, 0, 1, 5, 0.2, 10.0)
+    assert "--num_frames 5" in output.read_text()

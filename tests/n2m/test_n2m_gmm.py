@@ -205,3 +205,60 @@ def test_widened_scales_every_covariance_by_the_square():
     torch.testing.assert_close(wide.covariances(), 9.0 * params.covariances())
     torch.testing.assert_close(wide.means, params.means)
     assert params.widened(1.0) is params
+
+
+def test_in_frame_maps_the_density_with_the_poses():
+    gen = torch.Generator().manual_seed(4)
+    A = torch.randn(2, 3, 3, generator=gen)
+    S = 0.3 * (A + A.transpose(-1, -2)) - 2.0 * torch.eye(3)
+    mixture = GMMParams.from_weights(
+        torch.tensor([[0.3, 0.7], [0.5, 0.5]]),
+        torch.randn(2, 2, 3, generator=gen),
+        S[None].expand(2, 2, 3, 3),
+    )
+    X_AB = torch.tensor([[0.4, -1.2, 2.5], [-0.3, 0.1, -1.0]])
+    poses_B = torch.randn(2, 5, 3, generator=gen)
+    c, s = torch.cos(X_AB[:, 2:3]), torch.sin(X_AB[:, 2:3])
+    x, y = poses_B[..., 0], poses_B[..., 1]
+    poses_A = torch.stack(
+        [c * x - s * y + X_AB[:, :1], s * x + c * y + X_AB[:, 1:2], poses_B[..., 2] + X_AB[:, 2:]],
+        dim=-1,
+    )
+    moved = mixture.in_frame(X_AB)
+    # A rigid map has unit Jacobian: the density at a pose is the density at its image.
+    torch.testing.assert_close(
+        moved.log_prob(poses_A), mixture.log_prob(poses_B), atol=1e-4, rtol=0
+    )
+    torch.testing.assert_close(moved.weights, mixture.weights)
+    # And back: X_BA undoes it.
+    X_BA = torch.stack(
+        [
+            -(c[:, 0] * X_AB[:, 0] + s[:, 0] * X_AB[:, 1]),
+            s[:, 0] * X_AB[:, 0] - c[:, 0] * X_AB[:, 1],
+            -X_AB[:, 2],
+        ],
+        dim=-1,
+    )
+    back = moved.in_frame(X_BA)
+    torch.testing.assert_close(back.means, mixture.means, atol=1e-5, rtol=0)
+    torch.testing.assert_close(back.S, mixture.S, atol=1e-5, rtol=0)
+
+
+def test_aligned_to_first_pairs_components_by_their_means():
+    means = torch.tensor(
+        [
+            [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]],
+            [[-0.9, 0.1, 0.0], [1.1, 0.0, 0.1]],  # the same two modes, in the other order
+        ]
+    )
+    S = torch.stack([torch.eye(3) * -2.0, torch.eye(3) * -1.0])[None].expand(2, 2, 3, 3)
+    mixture = GMMParams.from_weights(torch.tensor([[0.9, 0.1], [0.2, 0.8]]), means, S)
+    aligned = mixture.aligned_to_first()
+    torch.testing.assert_close(aligned.means[1], means[1, [1, 0]])
+    torch.testing.assert_close(aligned.weights[1], torch.tensor([0.8, 0.2]))
+    torch.testing.assert_close(aligned.S[1], S[1, [1, 0]])
+    torch.testing.assert_close(aligned.means[0], means[0])
+    # Without the alignment the average would mix the two modes into two at the origin.
+    averaged = aligned.average_over_batch()
+    torch.testing.assert_close(averaged.means[0, :, 0], torch.tensor([1.05, -0.95]))
+    torch.testing.assert_close(averaged.weights[0], torch.tensor([0.85, 0.15]))

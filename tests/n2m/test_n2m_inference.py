@@ -9,8 +9,8 @@ from pydrake.systems.framework import DiagramBuilder
 
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose
 from n2m_drake.n2m.encoders import PointNetConfig
-from n2m_drake.n2m.gmm import GMMHeadConfig
-from n2m_drake.n2m.inference import InferenceConfig, N2MInference
+from n2m_drake.n2m.gmm import GMMHeadConfig, GMMParams
+from n2m_drake.n2m.inference import InferenceConfig, N2MInference, _in_frames, frames_B
 from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
@@ -191,6 +191,64 @@ def test_inference_copy_gives_the_models_outputs_and_leaves_it_alone(scene):
         a, b = model.eval()(x, groups), fast(x, groups)
     torch.testing.assert_close(a.means, b.means, rtol=0, atol=0)
     torch.testing.assert_close(a.S, b.S, rtol=0, atol=0)
+
+
+def test_frames_are_a_centred_set_of_small_displacements():
+    X_BF = frames_B(5, 0.15, 15.0)
+    np.testing.assert_array_equal(X_BF[0], [0.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.linalg.norm(X_BF[1:, :2], axis=1), 0.15)
+    np.testing.assert_allclose(np.degrees(X_BF[1:, 2]), [15.0, -15.0, 15.0, -15.0])
+    np.testing.assert_allclose(X_BF.sum(axis=0), 0.0, atol=1e-12)
+    assert frames_B(1, 0.15, 15.0).shape == (1, 3)
+
+
+def test_frames_are_the_views_from_the_displaced_bases(scene):
+    cloud, *_ = scene
+    inference = N2MInference(model_aiming_at([0.5, -0.2, 0.3]), InferenceConfig(num_points=2048))
+    draws = inference.draws(cloud, X_WB, 2)
+    groups = inference.model.group(list(draws))
+    X_BF = frames_B(3, 0.2, 20.0)
+    points, repeated, member_X_BF = _in_frames(draws, groups, X_BF)
+    assert points.shape == (6, 2048, 6) and member_X_BF.shape == (6, 3)
+    for k in range(3):
+        # Member (frame k, draw d) is draw d as observed from the base pose X_WB ∘ X_BF_k:
+        # the same world cloud, the same voxels drawn, expressed in the displaced base frame.
+        displaced = inference.draws(cloud, se2_compose(X_WB, X_BF[k]), 2)
+        np.testing.assert_allclose(points[2 * k : 2 * k + 2], displaced, atol=2e-5)
+        np.testing.assert_allclose(member_X_BF[2 * k : 2 * k + 2], X_BF[[k, k]], atol=1e-6)
+        for level in range(groups.num_levels):
+            np.testing.assert_array_equal(
+                repeated.centers[level][2 * k + 1], groups.centers[level][1]
+            )
+
+
+def test_frames_average_the_predictions_mapped_back_to_the_base(scene):
+    cloud, *_ = scene
+    # An (untrained) model that puts the pose 0.5 m ahead whatever it sees: the frames' mapped
+    # back predictions then differ by the displacements' rotations of that offset.
+    model = model_aiming_at([0.5, -0.2, 0.3])
+    config = InferenceConfig(num_points=2048, num_frames=5, frame_radius_m=0.2, frame_yaw_deg=20)
+    result = N2MInference(model, config).predict(cloud, X_WB)
+    # Each frame alone: the one-frame prediction from the displaced base, in world.
+    one = N2MInference(model, InferenceConfig(num_points=2048))
+    members = []
+    for X_BF in frames_B(5, 0.2, 20.0):
+        X_WF = se2_compose(X_WB, X_BF)
+        mixture = one.predict(cloud, X_WF).mixture
+        members.append(mixture.in_frame(torch.tensor(X_WF[None], dtype=torch.float32)))
+    stacked = GMMParams(
+        torch.cat([m.log_weights for m in members]),
+        torch.cat([m.means for m in members]),
+        torch.cat([m.S for m in members]),
+    )
+    expected = stacked.aligned_to_first().average_over_batch()
+    order = expected.mode_order()[0].numpy()
+    np.testing.assert_allclose(
+        result.means_W, expected.mode_means(order[None])[0].numpy(), atol=2e-3
+    )
+    assert not np.allclose(result.means_W[0], one.predict(cloud, X_WB).means_W[0], atol=2e-3)
+    with pytest.raises(ValueError, match="num_frames must be >= 1"):
+        InferenceConfig(num_frames=0)
 
 
 def test_an_isolated_point_stays_an_outlier_when_the_draw_repeats():
