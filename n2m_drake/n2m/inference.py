@@ -42,8 +42,8 @@ import torch
 
 from n2m_drake.cpu import native_bf16, torch_threads
 from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
+from n2m_drake.n2m.frames import frames_B, in_frames
 from n2m_drake.n2m.gmm import GMMParams
-from n2m_drake.n2m.grouping import CloudGroups
 from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask, workspace_mask
@@ -188,38 +188,6 @@ def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
     return np.concatenate([rng.permutation(k), rng.integers(0, k, n - k)])
 
 
-def frames_B(num_frames: int, radius_m: float, yaw_deg: float) -> np.ndarray:
-    """X_BF (num_frames, 3) of `InferenceConfig.num_frames`: B itself, then frames whose origins
-    are evenly spaced on the circle of `radius_m` about B's (the first on B's +x axis) and
-    whose yaws alternate +`yaw_deg`, −`yaw_deg`: with an even number (≥ 2) of displaced
-    frames the offsets sum to zero, so the set is centred on B."""
-    k = np.arange(num_frames - 1)
-    phi = 2.0 * np.pi * k / max(num_frames - 1, 1)
-    displaced = np.stack(
-        [radius_m * np.cos(phi), radius_m * np.sin(phi), np.radians(yaw_deg) * (1 - 2 * (k % 2))],
-        axis=-1,
-    )
-    return np.concatenate([np.zeros((1, 3)), displaced])
-
-
-def _in_frames(
-    points: np.ndarray, groups: CloudGroups, X_BF: np.ndarray
-) -> tuple[np.ndarray, CloudGroups, np.ndarray]:
-    """The (D, N, 6) draws, each expressed in every frame of X_BF (F, 3), frame-major:
-    (F·D, N, 6); the groups repeated (FPS and kNN depend only on distances), and the pose in
-    B of each member's frame (F·D, 3), which maps its prediction back."""
-    num_draws = len(points)
-    out = np.repeat(points[None], len(X_BF), axis=0)  # (F, D, N, 6)
-    for k, X_FB in enumerate(se2_inverse(X_BF)):
-        out[k, ..., :3] = se2_apply(X_FB, points[..., :3]).reshape(points[..., :3].shape)
-    members = torch.arange(len(X_BF) * num_draws) % num_draws
-    return (
-        out.reshape(len(X_BF) * num_draws, *points.shape[1:]),
-        groups.index(members),
-        np.repeat(X_BF, num_draws, axis=0).astype(np.float32),
-    )
-
-
 def _expm_symmetric(S: np.ndarray) -> np.ndarray:
     """expm of symmetric matrices (..., n, n) through their eigendecomposition: Σ = V e^Λ Vᵀ
     (float64; ~20× cheaper than `torch.linalg.matrix_exp` on a few 3 × 3 matrices)."""
@@ -362,7 +330,7 @@ class N2MInference:
             groups = self.model.group(list(points))
             if c.num_frames > 1:
                 X_BF = frames_B(c.num_frames, c.frame_radius_m, c.frame_yaw_deg)
-                points, groups, X_BF = _in_frames(points, groups, X_BF)
+                points, groups, X_BF = in_frames(points, groups, X_BF)
             params = self.model(torch.from_numpy(points), groups)
         if c.num_frames > 1:
             params = params.in_frame(torch.from_numpy(X_BF))

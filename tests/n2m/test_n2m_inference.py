@@ -9,8 +9,9 @@ from pydrake.systems.framework import DiagramBuilder
 
 from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose
 from n2m_drake.n2m.encoders import PointNetConfig
+from n2m_drake.n2m.frames import frames_B, in_frames
 from n2m_drake.n2m.gmm import GMMHeadConfig, GMMParams
-from n2m_drake.n2m.inference import InferenceConfig, N2MInference, _in_frames, frames_B
+from n2m_drake.n2m.inference import InferenceConfig, N2MInference
 from n2m_drake.n2m.model import ModelConfig, build_model, save_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
@@ -208,7 +209,7 @@ def test_frames_are_the_views_from_the_displaced_bases(scene):
     draws = inference.draws(cloud, X_WB, 2)
     groups = inference.model.group(list(draws))
     X_BF = frames_B(3, 0.2, 20.0)
-    points, repeated, member_X_BF = _in_frames(draws, groups, X_BF)
+    points, repeated, member_X_BF = in_frames(draws, groups, X_BF)
     assert points.shape == (6, 2048, 6) and member_X_BF.shape == (6, 3)
     for k in range(3):
         # Member (frame k, draw d) is draw d as observed from the base pose X_WB ∘ X_BF_k:
