@@ -4,7 +4,8 @@
         --data outputs/n2m_rollouts/pick --output artifacts/checkpoints/pick.eval.json
 
 For every held-out successful rollout (the validation split stored next to the checkpoint in
-``<checkpoint>.metrics.json`` by ``n2m.train --copy_to``, or ``--rollouts all``) the rollout's
+``<checkpoint>.metrics.json`` by ``n2m.train --copy_to``; ``--rollouts unseen``: those the
+checkpoint neither trained nor validated on; ``--rollouts all``: every one) the rollout's
 own scene is rebuilt (its seed fixes the layout and the task state) and the robot stands at
 ``--views`` seeded navigation end poses (task area around the reference of the label's mode,
 robot free, the target seen by the head camera: `policies.rollout.task_area_poses`). At each,
@@ -165,18 +166,23 @@ def evaluate(
     successes = [e for e in manifest["rollouts"] if e["success"] and e.get("file")]
     loaded_successes = [load_rollout(data / e["file"]) for e in successes]
     all_success_T = np.stack([in_task_frame(r, r.X_WB[None])[0] for r in loaded_successes])
-    if rollouts == "val":
+    if rollouts in ("val", "unseen"):
         metrics_file = checkpoint.with_suffix(".metrics.json")
         if not metrics_file.is_file():
             raise UserError(
                 f"{metrics_file} (the checkpoint's train/validation split) is missing; "
                 "--rollouts all evaluates on every rollout"
             )
-        held_out = set(json.loads(metrics_file.read_text())["val_rollouts"])
+        split = json.loads(metrics_file.read_text())
+        if rollouts == "val":
+            held_out = set(split["val_rollouts"])
+        else:  # the directory's rollouts that the run neither trained nor validated on
+            used = set(split["train_rollouts"]) | set(split["val_rollouts"])
+            held_out = {r.index for r in loaded_successes} - used
     else:
         held_out = {r.index for r in loaded_successes}
     if not held_out & {r.index for r in loaded_successes}:
-        hint = "; --rollouts all evaluates on every rollout" if rollouts == "val" else ""
+        hint = "; --rollouts all evaluates on every rollout" if rollouts != "all" else ""
         raise UserError(
             f"no held-out successful rollouts in {data} (the checkpoint's "
             f"validation split: {sorted(held_out) or 'none'}){hint}"
@@ -326,7 +332,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m n2m_drake.n2m.evaluate", description=__doc__)
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--data", type=Path, required=True, help="the rollout directory")
-    parser.add_argument("--rollouts", choices=("val", "all"), default="val")
+    parser.add_argument(
+        "--rollouts", choices=("val", "all", "unseen"), default="val",
+        help="which successful rollouts of --data: the checkpoint's validation split, all, or "
+        "those it neither trained nor validated on (e.g. a data-efficiency run's checkpoint "
+        "judged on the rest of the collection)",
+    )  # fmt: skip
     parser.add_argument(
         "--views", type=positive_int, default=10, help="navigation poses per rollout"
     )

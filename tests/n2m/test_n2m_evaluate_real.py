@@ -1,9 +1,13 @@
 """n2m.evaluate judges what runs: the real head-camera capture at navigation poses in the
 rollout's own scene, not a view re-rendered from the stitched cloud."""
 
+import json
+import shutil
+
 import numpy as np
 import pytest
 
+from n2m_drake.cli import UserError
 from n2m_drake.n2m import evaluate as evaluate_module
 from n2m_drake.n2m import pose_metrics
 from n2m_drake.n2m.data.capture import capture_poses, capture_scene
@@ -248,3 +252,17 @@ def test_cli_passes_the_frame_averaging_settings(tmp_path, monkeypatch):
     # rollouts, views, seed, num_draws, num_frames, frame_radius_m, frame_yaw_deg
     assert seen["args"] == ("val", 10, 0, 1, 5, 0.2, 10.0)
     assert "--num_frames 5" in output.read_text()
+
+
+def test_unseen_rollouts_are_those_the_run_neither_trained_nor_validated_on(
+    pick_rollouts, tiny_n2m_checkpoint, tmp_path
+):
+    checkpoint = tmp_path / "run.pt"
+    shutil.copy(tiny_n2m_checkpoint, checkpoint)
+    metrics = checkpoint.with_suffix(".metrics.json")
+    metrics.write_text(json.dumps({"train_rollouts": [0], "val_rollouts": []}))
+    rows = evaluate_module.evaluate(checkpoint, pick_rollouts, "unseen", views=1)["predictions"]
+    assert {row["rollout"] for row in rows} == {1}
+    metrics.write_text(json.dumps({"train_rollouts": [0], "val_rollouts": [1]}))
+    with pytest.raises(UserError, match="no held-out successful rollouts"):
+        evaluate_module.evaluate(checkpoint, pick_rollouts, "unseen", views=1)
