@@ -346,3 +346,27 @@ def test_a_per_policy_checkpoint_is_labelled_with_its_policy():
     assert _checkpoint_label(Path("a/pick.pt"), "pick") == "pick"
     assert _checkpoint_label(Path("a/pick_transformer.pt"), "pick") == "pick, transformer policy"
     assert _checkpoint_label(Path("a/other.pt"), "pick") == "other"
+
+
+def test_capture_shift_table_orders_a_studys_runs_by_training_rollouts(tmp_path):
+    study = tmp_path / "artifacts" / "studies" / "pick_data_efficiency_v2"
+    summary = {"nll_mean": -1.0, "n2m_dist_nearest_success_m_median": 0.05,
+               "render_gap_m_median": 0.04, "render_gap_deg_median": 2.0,
+               "capture_shift_prediction_m_median": 0.1, "capture_shift_pairs": 40,
+               "capture_shift_at": "every navigation pose", "rollouts": "unseen"}  # fmt: skip
+    assert report.capture_shift_table(tmp_path)[0].startswith("_No capture-shift")
+    for run, used, shift in (("data_efficiency_10_s0", 10, 0.07), ("data_efficiency_5_s0", 5, 0.1)):
+        checkpoint = f"artifacts/studies/pick_data_efficiency_v2/checkpoints/{run}.pt"
+        _write(tmp_path / checkpoint.replace(".pt", ".metrics.json"),
+               {"train_rollouts": list(range(used - 1)), "val_rollouts": [used - 1]})  # fmt: skip
+        _write(study / "evaluate" / f"{run}.eval.json",
+               {"summary": {**summary, "checkpoint": checkpoint,
+                            "capture_shift_prediction_m_median": shift,
+                            "held_out_rollouts": list(range(used, 70)),
+                            "command": f"evaluate {run}"}})  # fmt: skip
+    lines = report.capture_shift_table(tmp_path)
+    rows = [line for line in lines if line.startswith("| pick_data_efficiency_v2 |")]
+    assert [row.split(" | ")[2] for row in rows] == ["5", "10"]  # by rollouts, not by name
+    assert "| 65 (unseen) | 0.100 m, 40 pairs |" in rows[0]
+    assert "| 60 (unseen) | 0.070 m, 40 pairs |" in rows[1]
+    assert any("`evaluate data_efficiency_5_s0`" in line for line in lines)

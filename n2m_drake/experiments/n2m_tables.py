@@ -285,3 +285,46 @@ def view_source_table(root: Path) -> list[str]:
 def _oracle(path: Path) -> dict | None:
     m = load_json(path)
     return m["summary"].get("oracle") if m else None
+
+
+def capture_shift_table(root: Path) -> list[str]:
+    """The capture shift against the number of training rollouts: a study's checkpoints
+    (``artifacts/studies/<study>/checkpoints/<run>.pt``, e.g. the data-efficiency runs)
+    evaluated on real captures in the collection's scenes they neither trained nor validated
+    on (``n2m.evaluate --rollouts unseen``, written to
+    ``artifacts/studies/<study>/evaluate/<run>.eval.json``)."""
+    rows, commands = [], []
+    for path in sorted((root / "artifacts" / "studies").glob("*/evaluate/*.eval.json")):
+        e = load_json(path)["summary"]
+        checkpoint = Path(e["checkpoint"])  # as the command named it, from the repo root
+        train = load_json((root / checkpoint).with_suffix(".metrics.json"))
+        if not train:
+            continue
+        num_train = len(train["train_rollouts"]) + len(train["val_rollouts"])
+        unseen = len(e["held_out_rollouts"])
+        rows.append(
+            (
+                path.parent.parent.name,
+                num_train,
+                f"| {path.parent.parent.name} | {path.name.removesuffix('.eval.json')} | "
+                f"{num_train} | {unseen} ({e.get('rollouts', 'unseen')}) | {_capture_cell(e)} | "
+                f"{e['nll_mean']:.2f} | {e['n2m_dist_nearest_success_m_median']:.3f} m | "
+                f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° |",
+            )
+        )
+        commands.append(f"- {path.relative_to(root)}: `{e.get('command', '')}`")
+    if not rows:
+        return ["_No capture-shift evaluations of study checkpoints yet._"]
+    return [
+        "The capture-shift check (a capture 0.3 m to either side of each navigation pose; target",
+        "≤ 0.03 m) on checkpoints trained on more or fewer of one collection's rollouts, each",
+        "judged on real captures in the collection's scenes it never saw (its own unseen set;",
+        "the sets differ in size, not in distribution).",
+        "",
+        "| study | run | training rollouts | scenes evaluated | capture shift 0.3 m → moves | "
+        "NLL (real) | N2M → nearest success | real vs re-rendered prediction |",
+        "|---|---|---|---|---|---|---|---|",
+        *(row for _, _, row in sorted(rows)),
+        "",
+        *commands,
+    ]

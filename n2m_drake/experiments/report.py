@@ -12,7 +12,8 @@
   encoders' ``artifacts/checkpoints/pretrained/<run>/metrics.json`` (``n2m.pretrain``),
 - ``artifacts/reposition/<task>.json`` (``experiments.reposition``),
 - ``artifacts/benchmark/<task>/results.json`` (``experiments.benchmark``),
-- ``artifacts/studies/<name>/results.json`` (``experiments.study``),
+- ``artifacts/studies/<name>/results.json`` (``experiments.study``) and
+  ``artifacts/studies/<name>/evaluate/<run>.eval.json`` (``n2m.evaluate --rollouts unseen``),
 - ``artifacts/sequence/<task>/<name>/`` (``run_sequence --copy_to``).
 
 Each table names the command that produced its numbers.
@@ -39,6 +40,7 @@ from n2m_drake.experiments.closed_loop_tables import (
     sequence_table,
 )
 from n2m_drake.experiments.n2m_tables import (
+    capture_shift_table,
     load_json,
     n2m_table,
     pretraining_table,
@@ -194,6 +196,7 @@ def render(root: Path = REPO_ROOT) -> str:
     lines += ["", "### N2M: held-out evaluation of the shipped checkpoints", "", *n2m_table(root)]
     lines += ["", "### N2M: self-supervised pretraining ablation", "", *pretraining_table(root)]
     lines += ["", "### N2M: training views, re-rendered vs simulated", "", *view_source_table(root)]
+    lines += ["", "### N2M: capture shift vs training rollouts", "", *capture_shift_table(root)]
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
     lines += ["", "### Benchmark: predictors × policies over seeds", "", *benchmark_table(root)]
     lines += ["", "### Studies: data efficiency, generalization, ablations", ""]

@@ -264,6 +264,7 @@ def evaluate(
         "data": str(data),
         "input": "real head-camera captures at navigation poses (rendered_*: S re-rendered "
         "at the same poses, the training input)",
+        "rollouts": rollouts,
         "held_out_rollouts": sorted(held_out),
         "num_predictions": len(rows),
         "nll_mean": float(np.mean([row["nll"] for row in rows])),
