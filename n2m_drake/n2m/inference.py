@@ -16,7 +16,9 @@
    (`GMMParams.average_over_batch`): test-time averaging over the point draw. Measured on
    pick's held-out scenes it barely steadies the prediction against the capture pose (the
    capture-shift median 0.050 m at 1 draw, 0.044 m at 2, 0.043 m at 4) for 1.6× / 2.7× the
-   forward time, so the default is 1.
+   forward time, so the default is 1. `num_frames` > 1 likewise presents the draws in base
+   frames displaced by a few cm and degrees and averages the predictions mapped back to B
+   (`n2m.frames`); it steadies them no more.
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density, then
    (only when none of those is free either) a round of `num_samples` draws from the mixture
@@ -92,7 +94,8 @@ class InferenceConfig:
             frame's doing: on 20 pick rollouts' scenes (325 shifted pairs, the 20-rollout
             M = 300 checkpoint) the capture-shift median was 0.056 m with one frame and
             0.054–0.056 m with 5 or 9 (0.15–0.2 m, ±15° or one of them zero), for 1.2–1.7×
-            the inference time, and 0.086 m with four 90° turns: the network is already
+            the inference time (a first version that turned the cloud by 90°, 180° and
+            270°, outside the trained range, gave 0.086 m): the network is already
             nearly consistent across small frame changes, so the move comes from what the
             shifted camera sees, and the default is 1.
         crop_radius_m, crop_min_height_m: the workspace crop (`AugmentConfig`'s, which
