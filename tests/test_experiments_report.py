@@ -311,6 +311,12 @@ def test_studies_table_names_the_test_scenes_and_reads_the_aggregate(tmp_path):
     result |= {"planned": ["gen_1_s0", "gen_2_s0", "gen_3_s0"], "runs": [{"variant": "gen_1_s0"}]}
     _write(tmp_path / "artifacts/studies/pick_gen/results.json", result)
     assert any("partial: 1 of 3 runs" in line for line in studies_table(tmp_path))
+    # A results.json written by a --values run before it stored the whole study's command:
+    # the table names the command that resumes the whole study.
+    result["command"] = "python -m n2m_drake.experiments.study --seeds 3 --values 40 --trials 50"
+    _write(tmp_path / "artifacts/studies/pick_gen/results.json", result)
+    line = next(line for line in studies_table(tmp_path) if "partial" in line)
+    assert "`python -m n2m_drake.experiments.study --seeds 3 --trials 50`" in line
 
 
 def test_quick_runs_every_experiment_into_its_own_directory(tmp_path, monkeypatch):

@@ -373,6 +373,9 @@ def test_values_trains_only_those_named_and_keeps_finished_others(tmp_path, roll
     assert [c[c.index("--copy_to") + 1].split("/")[-1] for c in commands] == ["positional_off.pt"]
     result = json.loads((out / "results.json").read_text())
     assert [r["variant"] for r in result["runs"]] == ["positional_off"]  # "on": not run yet
+    # results.json names the whole study's command; this run's is kept beside it.
+    assert "--values" not in result["command"] and "--values off" in result["last_command"]
+    assert result["command"] == result["last_command"].replace(" --values off", "")
     assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
     # "off" is finished and its trials are in their file: read back, nothing run for it.
     _trials_file(out / "reposition" / "positional_off.json",
@@ -387,6 +390,12 @@ def test_values_trains_only_those_named_and_keeps_finished_others(tmp_path, roll
     assert len(commands) == 2  # each trained once
     with pytest.raises(UserError, match="--values: 1000 not among the values of this"):
         study.main(_argv("viewpoints", tmp_path / "data", out, "--values", "1000"))  # --quick
+
+
+def test_the_study_command_drops_only_the_values_option():
+    argv = ["--study", "viewpoints", "--values", "10", "30", "--trials", "50", "--values=5"]
+    assert study.without_values(argv) == ["--study", "viewpoints", "--trials", "50"]
+    assert study.without_values(["--values", "on"]) == []
 
 
 def test_reuse_skips_what_this_study_could_not_judge(tmp_path, rollout_factory, monkeypatch):

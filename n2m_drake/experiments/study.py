@@ -62,7 +62,11 @@ again, and the Oracle and Reachability trials when they are of the same scenes.
 ``--values`` trains and judges only the values named (in the study's order; e.g.
 ``--values 0 300``: no augmentation and the default, before the rest of the sweep); variants of
 other values whose training and trials are both finished stay in the results (read back,
-nothing run). ``--quick``: the first two values, one seed, a training of a few
+nothing run), and ``results.json`` names the whole study's command (this one less
+``--values``, which resumes and trains the rest; this run's is ``last_command``). Two
+``--values`` runs of one study may run side by side on disjoint values; each write of
+``results.json`` holds the rows finished when that run started and its own, and a later
+run of the study writes them all. ``--quick``: the first two values, one seed, a training of a few
 steps and one trial each (CI).
 """
 
@@ -85,7 +89,7 @@ from n2m_drake.experiments import reposition
 from n2m_drake.experiments.benchmark import mean_std
 from n2m_drake.experiments.n2m_tables import load_json
 from n2m_drake.experiments.reposition_resume import SCENE_KEYS
-from n2m_drake.experiments.study_report import plot, table
+from n2m_drake.experiments.study_report import plot, table, without_values
 from n2m_drake.experiments.study_spec import (
     STUDY_NAMES,
     Variant,
@@ -205,7 +209,9 @@ def _run_row(summary: dict, metrics: dict) -> dict:
     }
 
 
-def run(args, command: str) -> dict:
+def run(args, command: str, study_command: str | None = None) -> dict:
+    """The study: `command` is this invocation (each variant's trials record it);
+    `study_command` (default: `command`) the whole study's, which results.json names."""
     trials = QUICK_TRIALS if args.quick else args.trials
     out_dir = args.output_dir
     spec = studies(args.pretrained)[args.study]
@@ -233,7 +239,8 @@ def run(args, command: str) -> dict:
         output=out_dir / "reposition" / "baselines.json", **common,
     )  # fmt: skip
     result = {
-        "command": command,
+        "command": study_command or command,
+        "last_command": command,
         "study": args.study,
         "task": args.task,
         "data": str(args.data),
@@ -295,8 +302,9 @@ def main(argv=None) -> int:
         parser.error("--ray_address needs --backend ray")
     if not (args.data / "manifest.json").is_file():
         raise UserError(f"--data: {args.data} has no manifest.json (an n2m.data.collect output)")
-    given = sys.argv[1:] if argv is None else argv
-    result = run(args, "python -m n2m_drake.experiments.study " + shlex.join(map(str, given)))
+    given = [str(token) for token in (sys.argv[1:] if argv is None else argv)]
+    prefix = "python -m n2m_drake.experiments.study "
+    result = run(args, prefix + shlex.join(given), prefix + shlex.join(without_values(given)))
     print("\n".join(table(result)))
     return 0
 

@@ -3,11 +3,34 @@
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import numpy as np
 
 from n2m_drake.runs import write_png
+
+
+def without_values(argv: list[str]) -> list[str]:
+    """`argv` less its ``--values`` option (``--values a b``, ``--values=a``): the command of
+    the whole study, which a ``--values`` run is a part of (run without it, it resumes and
+    trains what is left)."""
+    out, skipping = [], False
+    for token in argv:
+        if token == "--values":
+            skipping = True
+        elif skipping and not token.startswith("--"):
+            continue
+        elif not token.startswith("--values="):
+            skipping = False
+            out.append(token)
+    return out
+
+
+def study_command(result: dict) -> str:
+    """The whole study's command: results.json's, less a ``--values`` option that a study
+    written before it kept only the whole study's command may still carry."""
+    return shlex.join(without_values(shlex.split(result["command"])))
 
 
 def ordered_values(result: dict) -> list[str]:
@@ -69,11 +92,10 @@ def studies_table(root: Path) -> list[str]:
         partial = ""
         if planned and not set(planned) <= done:
             finished = sum(name in done for name in planned)
-            how = "without --values" if " --values " in result["command"] else "the command"
-            partial = f"; partial: {finished} of {len(planned)} runs, rerun {how} to go on"
+            partial = f"; partial: {finished} of {len(planned)} runs, rerun the command to go on"
         lines += [
             f"**{result['task']}: {result['study']}** ({result['trials']} trials per run, "
-            f"{result['seeds']} seed(s) per value{scenes}{partial}) — `{result['command']}`"
+            f"{result['seeds']} seed(s) per value{scenes}{partial}) — `{study_command(result)}`"
             + "".join(f"; its rollouts: `{c}`" for c in result.get("data_commands", [])[:1]),
             "",
             *table(result),
