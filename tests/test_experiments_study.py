@@ -383,7 +383,7 @@ def test_values_trains_only_those_named_and_keeps_finished_others(tmp_path, roll
     calls.clear()
     writes = _record_writes(monkeypatch)  # each results.json holds "off", not only the last
     assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
-    assert writes == [["on", "off"]]
+    assert writes == [["off"], ["on", "off"]]  # at once, then after "on"
     runs = json.loads((out / "results.json").read_text())["runs"]
     assert [(r["value"], r["success_rate"]) for r in runs] == [("on", 1.0), ("off", 0.0)]
     assert [name for _, name in calls] == ["baselines.json", "positional_on.json"]
@@ -431,5 +431,26 @@ def test_every_results_write_keeps_the_finished_runs(tmp_path, rollout_factory, 
     # The whole sweep: "on" is trained first; "off" (planned after it, finished) is in the
     # results from the first write on, as it would be if the run were stopped after "on".
     assert study.main(_argv("positional", tmp_path / "data", out)) == 0
-    assert writes == [["on", "off"], ["on", "off"]]
+    assert writes == [["off"], ["on", "off"], ["on", "off"]]
     assert len(commands) == 2  # "off" is not trained again
+
+
+def test_a_run_finished_beside_this_one_is_in_its_next_write(tmp_path, rollout_factory,
+                                                             monkeypatch):  # fmt: skip
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    out, commands = tmp_path / "out", []
+    fake = _fake_training(commands)
+
+    def train(cmd, **kw):  # while "on" trains, another run of the study finishes "off"
+        off = out / "checkpoints" / "positional_off.pt"
+        off.parent.mkdir(parents=True, exist_ok=True)
+        off.write_bytes(b"checkpoint positional_off.pt")
+        off.with_suffix(".metrics.json").write_text(json.dumps({"epochs_done": 3}))
+        _trials_file(out / "reposition" / "positional_off.json", off, 0)
+        return fake(cmd, **kw)
+
+    monkeypatch.setattr(study_train.subprocess, "run", train)
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    writes = _record_writes(monkeypatch)
+    assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
+    assert writes == [["on", "off"]]  # nothing was finished at the start: no write then

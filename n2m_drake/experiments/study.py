@@ -64,9 +64,9 @@ again, and the Oracle and Reachability trials when they are of the same scenes.
 other values whose training and trials are both finished stay in the results (read back,
 nothing run), and ``results.json`` names the whole study's command (this one less
 ``--values``, which resumes and trains the rest; this run's is ``last_command``). Two
-``--values`` runs of one study may run side by side on disjoint values; each write of
-``results.json`` holds the rows finished when that run started and its own, and a later
-run of the study writes them all. ``--quick``: the first two values, one seed, a training of a few
+``--values`` runs of one study may run side by side on disjoint values: every write of
+``results.json`` reads back all the finished variants, the other run's too, so the later
+write holds both (a run starts with one such write when anything is finished). ``--quick``: the first two values, one seed, a training of a few
 steps and one trial each (CI).
 """
 
@@ -261,13 +261,25 @@ def run(args, command: str, study_command: str | None = None) -> dict:
     # Every finished variant is read back first, so each write of results.json holds them all
     # (a run interrupted before it reaches a later finished variant keeps its row); a
     # selected one is then judged again (resumed: nothing left to run) and its row replaced.
-    rows = {v.name: row for v in planned if (row := _finished_row(v, args, trials, scene, data))}
-    for variant in selected:
-        metrics = train_variant(variant, args, out_dir, trials, scene, data)
-        rows[variant.name] = _evaluate(variant, metrics, args, policy, trials, common, scene)
+    # Each write reads back, too, what another run of the study (side by side, on other
+    # values) has finished since, so the last write of either holds both.
+    rows: dict[str, dict] = {}
+
+    def write_results(at_start: bool = False) -> None:
+        for v in planned:
+            if v.name not in rows and (row := _finished_row(v, args, trials, scene, data)):
+                rows[v.name] = row
+        if at_start and not rows:
+            return  # nothing finished yet: no results.json
         result["runs"] = [rows[v.name] for v in planned if v.name in rows]
         result["aggregate"] = aggregate(args.study, result["runs"], baselines)
         write_json(out_dir / "results.json", result)
+
+    write_results(at_start=True)  # at once: everything finished so far, before any training
+    for variant in selected:
+        metrics = train_variant(variant, args, out_dir, trials, scene, data)
+        rows[variant.name] = _evaluate(variant, metrics, args, policy, trials, common, scene)
+        write_results()
     write_atomic(out_dir / "table.md", ("\n".join(table(result)) + "\n").encode())
     plot(result, out_dir / "success.png")
     return result
