@@ -66,8 +66,9 @@ nothing run), and ``results.json`` names the whole study's command (this one les
 ``--values``, which resumes and trains the rest; this run's is ``last_command``). Two
 ``--values`` runs of one study may run side by side on disjoint values: every write of
 ``results.json`` reads back all the finished variants, the other run's too, so the later
-write holds both (a run starts with one such write when anything is finished). ``--quick``: the first two values, one seed, a training of a few
-steps and one trial each (CI).
+write holds both (a run starts with one such write when anything is finished).
+``--quick``: the first two values, one seed, a training of a few steps and one trial each
+(CI).
 """
 
 from __future__ import annotations
