@@ -293,26 +293,26 @@ def capture_shift_table(root: Path) -> list[str]:
     evaluated on real captures in the collection's scenes they neither trained nor validated
     on (``n2m.evaluate --rollouts unseen``, written to
     ``artifacts/studies/<study>/evaluate/<run>.eval.json``)."""
-    rows, commands = [], []
+    runs = []  # (study, training rollouts, table row, command line)
     for path in sorted((root / "artifacts" / "studies").glob("*/evaluate/*.eval.json")):
         e = load_json(path)["summary"]
         checkpoint = Path(e["checkpoint"])  # as the command named it, from the repo root
         train = load_json((root / checkpoint).with_suffix(".metrics.json"))
         if not train:
             continue
+        study = path.parent.parent.name
         num_train = len(train["train_rollouts"]) + len(train["val_rollouts"])
-        unseen = len(e["held_out_rollouts"])
-        rows.append(
-            (
-                path.parent.parent.name,
-                num_train,
-                f"| {path.parent.parent.name} | {path.name.removesuffix('.eval.json')} | "
-                f"{num_train} | {unseen} ({e.get('rollouts', 'unseen')}) | {_capture_cell(e)} | "
-                f"{e['nll_mean']:.2f} | {e['n2m_dist_nearest_success_m_median']:.3f} m | "
-                f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° |",
-            )
+        row = (
+            f"| {study} | {path.name.removesuffix('.eval.json')} | {num_train} | "
+            f"{len(e['held_out_rollouts'])} ({e.get('rollouts', 'unseen')}) | "
+            f"{_capture_cell(e)} | {e['nll_mean']:.2f} | "
+            f"{e['n2m_dist_nearest_success_m_median']:.3f} m | "
+            f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° |"
         )
-        commands.append(f"- {path.relative_to(root)}: `{e.get('command', '')}`")
+        command = f"- {path.relative_to(root)}: `{e.get('command', '')}`"
+        runs.append((study, num_train, row, command))
+    runs.sort()
+    rows, commands = [run[2] for run in runs], [run[3] for run in runs]
     if not rows:
         return ["_No capture-shift evaluations of study checkpoints yet._"]
     return [
@@ -324,7 +324,7 @@ def capture_shift_table(root: Path) -> list[str]:
         "| study | run | training rollouts | scenes evaluated | capture shift 0.3 m → moves | "
         "NLL (real) | N2M → nearest success | real vs re-rendered prediction |",
         "|---|---|---|---|---|---|---|---|",
-        *(row for _, _, row in sorted(rows)),
+        *rows,
         "",
         *commands,
     ]

@@ -28,8 +28,8 @@ def without_values(argv: list[str]) -> list[str]:
 
 
 def study_command(result: dict) -> str:
-    """The whole study's command: results.json's, less a ``--values`` option that a study
-    written before it kept only the whole study's command may still carry."""
+    """The whole study's command: results.json's, less any ``--values`` option (a file
+    written before results.json stored the whole study's command may carry one)."""
     return shlex.join(without_values(shlex.split(result["command"])))
 
 
