@@ -376,3 +376,36 @@ def test_capture_shift_table_orders_a_studys_runs_by_training_rollouts(tmp_path)
     assert "| 65 (unseen) | 0.100 m, 40 pairs |" in rows[0]
     assert "| 60 (unseen) | 0.070 m, 40 pairs |" in rows[1]
     assert any("`evaluate data_efficiency_5_s0`" in line for line in lines)
+
+
+def test_capture_shift_table_adds_candidates_then_shipped_and_skips_rerendered(tmp_path):
+    ckpt = tmp_path / "artifacts" / "checkpoints"
+    summary = {"nll_mean": -2.0, "n2m_dist_nearest_success_m_median": 0.02,
+               "render_gap_m_median": 0.03, "render_gap_deg_median": 1.0,
+               "capture_shift_pairs": 300, "capture_shift_at": "every navigation pose",
+               "input": "real head-camera captures",
+               "held_out_rollouts": list(range(50))}  # fmt: skip
+    # A candidate whose checkpoint was evaluated where it was trained (outputs/, not in the
+    # repo): its split is read beside the evaluation.
+    _write(ckpt / "candidates" / "pick_big.metrics.json",
+           {"train_rollouts": list(range(200)), "val_rollouts": list(range(50))})  # fmt: skip
+    _write(ckpt / "candidates" / "pick_big.eval.json",
+           {"summary": {**summary, "checkpoint": "outputs/x/pick.pt", "command": "evaluate big",
+                        "capture_shift_prediction_m_median": 0.041}})  # fmt: skip
+    _write(ckpt / "pick.metrics.json", {"train_rollouts": list(range(80)), "val_rollouts": [80]})
+    _write(ckpt / "pick.eval.json",
+           {"summary": {**summary, "checkpoint": "artifacts/checkpoints/pick.pt",
+                        "capture_shift_prediction_m_median": 0.042}})  # fmt: skip
+    _write(ckpt / "drop.metrics.json", {"train_rollouts": [0], "val_rollouts": [1]})
+    _write(ckpt / "drop.eval.json",
+           {"summary": {**summary, "checkpoint": "artifacts/checkpoints/drop.pt",
+                        "input": "re-rendered views",
+                        "capture_shift_prediction_m_median": 0.01}})  # fmt: skip
+    lines = report.capture_shift_table(tmp_path)
+    rows = [line for line in lines if line.startswith("| ")][1:]  # less the header
+    assert [row.split(" | ")[:3] for row in rows] == [
+        ["| candidates", "pick_big", "250"],
+        ["| shipped", "pick", "81"],
+    ]  # the re-rendered drop evaluation is not a capture-shift figure of what runs
+    assert "| 50 (val) | 0.041 m, 300 pairs |" in rows[0]
+    assert any("`evaluate big`" in line for line in lines)

@@ -287,41 +287,61 @@ def _oracle(path: Path) -> dict | None:
     return m["summary"].get("oracle") if m else None
 
 
+def _capture_shift_evaluations(root: Path) -> list[tuple[str, Path]]:
+    """The real-capture evaluations the capture-shift table reads, each with its group: a
+    study's checkpoints judged on its collection's unseen scenes
+    (``artifacts/studies/<study>/evaluate/<run>.eval.json``), then the retrained candidates
+    (``artifacts/checkpoints/candidates/<name>.eval.json``) and the shipped checkpoints
+    (``artifacts/checkpoints/<task>.eval.json``), each judged on its validation split."""
+    ckpt = root / "artifacts" / "checkpoints"
+    found = [
+        (path.parent.parent.name, path)
+        for path in sorted((root / "artifacts" / "studies").glob("*/evaluate/*.eval.json"))
+    ]
+    found += [("candidates", path) for path in sorted((ckpt / "candidates").glob("*.eval.json"))]
+    return found + [("shipped", path) for path in sorted(ckpt.glob("*.eval.json"))]
+
+
 def capture_shift_table(root: Path) -> list[str]:
-    """The capture shift against the number of training rollouts: a study's checkpoints
-    (``artifacts/studies/<study>/checkpoints/<run>.pt``, e.g. the data-efficiency runs)
-    evaluated on real captures in the collection's scenes they neither trained nor validated
-    on (``n2m.evaluate --rollouts unseen``, written to
-    ``artifacts/studies/<study>/evaluate/<run>.eval.json``)."""
-    runs = []  # (study, training rollouts, table row, command line)
-    for path in sorted((root / "artifacts" / "studies").glob("*/evaluate/*.eval.json")):
+    """The capture shift against the number of training rollouts, one row per real-capture
+    evaluation of `_capture_shift_evaluations` whose checkpoint's training split
+    (``<checkpoint>.metrics.json``, the path as the evaluation names it, from the repo root)
+    is in the repo: a study's checkpoints (``n2m.evaluate --rollouts unseen``, e.g. the
+    data-efficiency runs), the candidates and the shipped checkpoints (their validation
+    split). Rows are grouped and, within a group, ordered by training rollouts."""
+    evaluations = _capture_shift_evaluations(root)
+    order = {group: i for i, group in enumerate(dict.fromkeys(g for g, _ in evaluations))}
+    runs = []  # (group, training rollouts, table row, command line)
+    for group, path in evaluations:
         e = load_json(path)["summary"]
-        checkpoint = Path(e["checkpoint"])  # as the command named it, from the repo root
-        train = load_json((root / checkpoint).with_suffix(".metrics.json"))
+        if not e.get("input", "real").startswith("real"):
+            continue  # only what the robot sees at run time
+        train = load_json((root / Path(e["checkpoint"])).with_suffix(".metrics.json"))
+        train = train or load_json(path.with_name(path.name.replace(".eval.", ".metrics.")))
         if not train:
             continue
-        study = path.parent.parent.name
         num_train = len(train["train_rollouts"]) + len(train["val_rollouts"])
         row = (
-            f"| {study} | {path.name.removesuffix('.eval.json')} | {num_train} | "
-            f"{len(e['held_out_rollouts'])} ({e.get('rollouts', 'unseen')}) | "
+            f"| {group} | {path.name.removesuffix('.eval.json')} | {num_train} | "
+            f"{len(e['held_out_rollouts'])} ({e.get('rollouts', 'val')}) | "
             f"{_capture_cell(e)} | {e['nll_mean']:.2f} | "
             f"{e['n2m_dist_nearest_success_m_median']:.3f} m | "
             f"{e['render_gap_m_median']:.3f} m, {e['render_gap_deg_median']:.1f}° |"
         )
         command = f"- {path.relative_to(root)}: `{e.get('command', '')}`"
-        runs.append((study, num_train, row, command))
-    runs.sort()
+        runs.append((group, num_train, row, command))
+    runs.sort(key=lambda run: (order[run[0]], run[1], run[2]))
     rows, commands = [run[2] for run in runs], [run[3] for run in runs]
     if not rows:
-        return ["_No capture-shift evaluations of study checkpoints yet._"]
+        return ["_No capture-shift evaluations yet._"]
     return [
         "The capture-shift check (a capture 0.3 m to either side of each navigation pose; target",
-        "≤ 0.03 m) on checkpoints trained on more or fewer of one collection's rollouts, each",
-        "judged on real captures in the collection's scenes it never saw (its own unseen set;",
-        "the sets differ in size, not in distribution).",
+        "≤ 0.03 m) on real captures in scenes the checkpoint never trained on: a study's",
+        "checkpoints, trained on more or fewer of one collection's rollouts, each on the",
+        "collection's scenes it never saw (its own unseen set; the sets differ in size, not in",
+        "distribution); the candidates and the shipped checkpoints on their validation split.",
         "",
-        "| study | run | training rollouts | scenes evaluated | capture shift 0.3 m → moves | "
+        "| group | run | training rollouts | scenes evaluated | capture shift 0.3 m → moves | "
         "NLL (real) | N2M → nearest success | real vs re-rendered prediction |",
         "|---|---|---|---|---|---|---|---|",
         *rows,

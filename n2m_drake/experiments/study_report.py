@@ -103,7 +103,8 @@ def studies_table(root: Path) -> list[str]:
         ]
         png = path.with_name("success.png")
         if png.is_file():
-            lines += [f"![{result['task']} {result['study']}]({png.relative_to(root)})", ""]
+            alt = f"{result['task']} {result['study']}: {png.parent.name}"
+            lines += [f"![{alt}]({png.relative_to(root)})", ""]
     return lines or ["_No studies run yet._"]
 
 
