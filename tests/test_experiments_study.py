@@ -454,3 +454,23 @@ def test_a_run_finished_beside_this_one_is_in_its_next_write(tmp_path, rollout_f
     writes = _record_writes(monkeypatch)
     assert study.main(_argv("positional", tmp_path / "data", out, "--values", "on")) == 0
     assert writes == [["on", "off"]]  # nothing was finished at the start: no write then
+
+
+def test_a_run_cut_short_leaves_a_table_of_what_it_finished(tmp_path, rollout_factory,
+                                                            monkeypatch):  # fmt: skip
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    out, commands = tmp_path / "out", []
+    fake = _fake_training(commands)
+
+    def train(cmd, **kw):  # the second training is cut (the session ends, a kill)
+        if commands:
+            raise KeyboardInterrupt
+        return fake(cmd, **kw)
+
+    monkeypatch.setattr(study_train.subprocess, "run", train)
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    with pytest.raises(KeyboardInterrupt):
+        study.main(_argv("positional", tmp_path / "data", out))
+    table = (out / "table.md").read_text()  # written with the results, not only at the end
+    assert "| on | 1 |" in table and "| off |" not in table
+    assert (out / "success.png").stat().st_size > 0

@@ -51,8 +51,9 @@ study (also when only a training got it): the training keeps its run directory a
 command resumes it, and the trials finished so far are kept. A training that its own
 ``--max_minutes`` stopped short of the epochs it asked for (a busy machine) is kept and
 counted in the table ("cut by the time budget"): its figure is not the planned run's.
-``results.json`` (atomic) is rewritten after every variant; ``table.md`` and ``success.png``
-(success per value, mean ± std over seeds, Oracle and Reachability as lines) at the end.
+``results.json`` (atomic), ``table.md`` and ``success.png`` (success per value, mean ± std
+over seeds, Oracle and Reachability as lines) are rewritten after every variant, from every
+variant finished so far (a run beside it on other values included).
 Study checkpoints are not committed (their metrics, configs and trials are): in a fresh clone a
 finished variant's figures are read back from its trials, and a variant whose trials are
 unfinished is an ``eval_error`` that says how to train it again. ``--reuse STUDY_DIR …`` copies
@@ -275,14 +276,14 @@ def run(args, command: str, study_command: str | None = None) -> dict:
         result["runs"] = [rows[v.name] for v in planned if v.name in rows]
         result["aggregate"] = aggregate(args.study, result["runs"], baselines)
         write_json(out_dir / "results.json", result)
+        write_atomic(out_dir / "table.md", ("\n".join(table(result)) + "\n").encode())
+        plot(result, out_dir / "success.png")
 
     write_results(at_start=True)  # at once: everything finished so far, before any training
     for variant in selected:
         metrics = train_variant(variant, args, out_dir, trials, scene, data)
         rows[variant.name] = _evaluate(variant, metrics, args, policy, trials, common, scene)
         write_results()
-    write_atomic(out_dir / "table.md", ("\n".join(table(result)) + "\n").encode())
-    plot(result, out_dir / "success.png")
     return result
 
 
