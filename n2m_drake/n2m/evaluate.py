@@ -55,6 +55,7 @@ import argparse
 import json
 import statistics
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -137,6 +138,17 @@ def _capture_shifts(
     return out
 
 
+def _split(checkpoint: Path) -> dict:
+    """The train/validation split `n2m.train --copy_to` stored beside `checkpoint`."""
+    metrics_file = checkpoint.with_suffix(".metrics.json")
+    if not metrics_file.is_file():
+        raise UserError(
+            f"{metrics_file} (the checkpoint's train/validation split) is missing; "
+            "--rollouts all evaluates on every rollout"
+        )
+    return json.loads(metrics_file.read_text())
+
+
 def evaluate(
     checkpoint: Path,
     data: Path,
@@ -147,13 +159,17 @@ def evaluate(
     num_frames: int = 1,
     frame_radius_m: float = InferenceConfig.frame_radius_m,
     frame_yaw_deg: float = InferenceConfig.frame_yaw_deg,
+    ensemble: Sequence[Path] = (),
 ) -> dict:
     """Held-out metrics from real head-camera captures at navigation poses, with the
-    re-rendered input at the same poses beside them (see the module docstring)."""
+    re-rendered input at the same poses beside them (see the module docstring). `ensemble`:
+    checkpoints run beside `checkpoint` on the same draws, all mixtures averaged (the
+    augmentation and settings are `checkpoint`'s; ``unseen`` leaves out the rollouts any of
+    them trained or validated on, ``val`` is `checkpoint`'s validation split)."""
     loaded = load_checkpoint(checkpoint)
     augment = _augment_config(loaded.extra)
     inference = N2MInference(
-        loaded.model,
+        [loaded.model] + [load_checkpoint(path).model for path in ensemble],
         InferenceConfig.for_checkpoint(
             loaded.extra,
             num_draws=num_draws,
@@ -167,17 +183,12 @@ def evaluate(
     loaded_successes = [load_rollout(data / e["file"]) for e in successes]
     all_success_T = np.stack([in_task_frame(r, r.X_WB[None])[0] for r in loaded_successes])
     if rollouts in ("val", "unseen"):
-        metrics_file = checkpoint.with_suffix(".metrics.json")
-        if not metrics_file.is_file():
-            raise UserError(
-                f"{metrics_file} (the checkpoint's train/validation split) is missing; "
-                "--rollouts all evaluates on every rollout"
-            )
-        split = json.loads(metrics_file.read_text())
+        members = (checkpoint, *ensemble) if rollouts == "unseen" else (checkpoint,)
+        splits = [_split(path) for path in members]
         if rollouts == "val":
-            held_out = set(split["val_rollouts"])
-        else:  # the directory's rollouts that the run neither trained nor validated on
-            used = set(split["train_rollouts"]) | set(split["val_rollouts"])
+            held_out = set(splits[0]["val_rollouts"])
+        else:  # the directory's rollouts that no run trained or validated on
+            used = {i for split in splits for i in split["train_rollouts"] + split["val_rollouts"]}
             held_out = {r.index for r in loaded_successes} - used
     else:
         held_out = {r.index for r in loaded_successes}
@@ -304,6 +315,7 @@ def evaluate(
         "mode_sigma_minor_m_median": med("mode_sigma_minor_m"),
         "mode_sigma_major_m_median": med("mode_sigma_major_m"),
         "num_draws": num_draws,
+        "ensemble": [str(path) for path in ensemble],
         "num_frames": num_frames,
         "frame_radius_m": frame_radius_m,
         "frame_yaw_deg": frame_yaw_deg,
@@ -360,6 +372,10 @@ def main(argv=None) -> int:
         "--frame_yaw_deg", type=float, default=InferenceConfig.frame_yaw_deg,
         help="the displaced frames' yaw, alternately ± (InferenceConfig.frame_yaw_deg)",
     )  # fmt: skip
+    parser.add_argument(
+        "--ensemble", type=Path, nargs="+", default=[],
+        help="more checkpoints run beside --checkpoint on the same draws, all mixtures averaged",
+    )  # fmt: skip
     parser.add_argument("--output", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
     check_output_file(args.output)
@@ -373,6 +389,7 @@ def main(argv=None) -> int:
         args.num_frames,
         args.frame_radius_m,
         args.frame_yaw_deg,
+        args.ensemble,
     )
     result["summary"]["command"] = "python -m n2m_drake.n2m.evaluate " + " ".join(
         sys.argv[1:] if argv is None else argv

@@ -18,6 +18,7 @@ All densities are computed in fp32 with autocast disabled, whatever the caller's
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -239,6 +240,23 @@ class GMMParams:
             weights = self.weights.float().mean(dim=0, keepdim=True)
             S = self.S.float().mean(dim=0, keepdim=True)
             return GMMParams.from_weights(weights, mean, S, self.wrap_copies)
+
+    @staticmethod
+    def concatenate(batches: Sequence[GMMParams]) -> GMMParams:
+        """The batches one after another along the batch axis (the same K and wrap)."""
+        if not batches:
+            raise ValueError("GMMParams.concatenate needs at least one batch")
+        first = batches[0]
+        if any(b.num_components != first.num_components for b in batches) or any(
+            b.wrap_copies != first.wrap_copies for b in batches
+        ):
+            raise ValueError("GMMParams.concatenate: the batches differ in K or wrap_copies")
+        return GMMParams(
+            torch.cat([b.log_weights for b in batches]),
+            torch.cat([b.means for b in batches]),
+            torch.cat([b.S for b in batches]),
+            first.wrap_copies,
+        )
 
     def detach(self) -> GMMParams:
         return GMMParams(

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -217,21 +218,36 @@ class N2MInference:
 
     def __init__(
         self,
-        model: N2MNet,
+        model: N2MNet | Sequence[N2MNet],
         config: InferenceConfig | None = None,
         footprint: Footprint | None = None,
     ) -> None:
         self.config = config or InferenceConfig()
-        self.model = _for_inference(model, self.config.bf16)
+        members = [model] if isinstance(model, N2MNet) else list(model)
+        if not members:
+            raise ValueError("N2MInference needs a model")
+        self.levels = members[0].grouping_levels()
+        if any(m.grouping_levels() != self.levels for m in members[1:]):
+            raise ValueError(
+                "N2MInference: the ensemble's members group their clouds differently "
+                f"({[m.grouping_levels() for m in members]}); they must share one grouping"
+            )
+        # An ensemble (several models): every member runs on the same draws and all the
+        # mixtures are averaged as the draws' are.
+        self.models = [_for_inference(m, self.config.bf16) for m in members]
+        self.model = self.models[0]
         self.footprint = footprint or Footprint()
-        self.levels = model.grouping_levels()
 
     @classmethod
-    def from_checkpoint(cls, path, config: InferenceConfig | None = None) -> N2MInference:
-        """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`);
-        without `config`, with the settings it was trained with (`for_checkpoint`)."""
+    def from_checkpoint(
+        cls, path, config: InferenceConfig | None = None, ensemble: Sequence = ()
+    ) -> N2MInference:
+        """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`),
+        and the `ensemble` checkpoints run beside it; without `config`, with the settings the
+        first was trained with (`for_checkpoint`)."""
         loaded = load_checkpoint(path)
-        return cls(loaded.model, config or InferenceConfig.for_checkpoint(loaded.extra))
+        members = [loaded.model] + [load_checkpoint(p).model for p in ensemble]
+        return cls(members, config or InferenceConfig.for_checkpoint(loaded.extra))
 
     def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray) -> np.ndarray:
         """The network's input for one draw: (num_points, 6) float32, xyz in B, rgb in [0, 1]
@@ -334,10 +350,11 @@ class N2MInference:
             if c.num_frames > 1:
                 X_BF = frames_B(c.num_frames, c.frame_radius_m, c.frame_yaw_deg)
                 points, groups, X_BF = in_frames(points, groups, X_BF)
-            params = self.model(torch.from_numpy(points), groups)
+            inputs = torch.from_numpy(points)
+            params = GMMParams.concatenate([m(inputs, groups) for m in self.models])
         if c.num_frames > 1:
-            params = params.in_frame(torch.from_numpy(X_BF))
-        if len(points) > 1:
+            params = params.in_frame(torch.from_numpy(X_BF).repeat(len(self.models), 1))
+        if params.batch_size > 1:
             params = params.aligned_to_first().average_over_batch()
         t2 = time.perf_counter()
         order = params.mode_order()[0].numpy()

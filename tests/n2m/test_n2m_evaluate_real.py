@@ -249,8 +249,8 @@ def test_cli_passes_the_frame_averaging_settings(tmp_path, monkeypatch):
     output = tmp_path / "eval.json"
     argv = ["--checkpoint", "c.pt", "--data", "d", "--num_frames", "5", "--frame_radius_m", "0.2"]
     assert evaluate_module.main([*argv, "--frame_yaw_deg", "10", "--output", str(output)]) == 0
-    # rollouts, views, seed, num_draws, num_frames, frame_radius_m, frame_yaw_deg
-    assert seen["args"] == ("val", 10, 0, 1, 5, 0.2, 10.0)
+    # rollouts, views, seed, num_draws, num_frames, frame_radius_m, frame_yaw_deg, ensemble
+    assert seen["args"] == ("val", 10, 0, 1, 5, 0.2, 10.0, [])
     assert "--num_frames 5" in output.read_text()
 
 
@@ -266,3 +266,28 @@ def test_unseen_rollouts_are_those_the_run_neither_trained_nor_validated_on(
     metrics.write_text(json.dumps({"train_rollouts": [0], "val_rollouts": [1]}))
     with pytest.raises(UserError, match="no held-out successful rollouts"):
         evaluate_module.evaluate(checkpoint, pick_rollouts, "unseen", views=1)
+
+
+def test_an_ensembles_unseen_rollouts_are_those_no_member_used(
+    pick_rollouts, tiny_n2m_checkpoint, tmp_path
+):
+    first, second = tmp_path / "a.pt", tmp_path / "b.pt"
+    for path in (first, second):
+        shutil.copy(tiny_n2m_checkpoint, path)
+    first.with_suffix(".metrics.json").write_text(
+        json.dumps({"train_rollouts": [0], "val_rollouts": []})
+    )
+    second.with_suffix(".metrics.json").write_text(
+        json.dumps({"train_rollouts": [], "val_rollouts": []})
+    )
+    result = evaluate_module.evaluate(first, pick_rollouts, "unseen", views=1, ensemble=[second])
+    assert {row["rollout"] for row in result["predictions"]} == {1}
+    assert result["summary"]["ensemble"] == [str(second)]
+    second.with_suffix(".metrics.json").write_text(
+        json.dumps({"train_rollouts": [], "val_rollouts": [1]})
+    )
+    with pytest.raises(UserError, match="no held-out successful rollouts"):
+        evaluate_module.evaluate(first, pick_rollouts, "unseen", views=1, ensemble=[second])
+    second.with_suffix(".metrics.json").unlink()
+    with pytest.raises(UserError, match="b.metrics.json"):
+        evaluate_module.evaluate(first, pick_rollouts, "unseen", views=1, ensemble=[second])

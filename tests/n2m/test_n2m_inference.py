@@ -281,3 +281,54 @@ def test_several_draws_run_as_one_batch_and_average(scene):
     assert result.X_WB == pytest.approx(three.predict(cloud, X_WB).X_WB)  # seeded
     with pytest.raises(ValueError, match="num_draws must be >= 1"):
         N2MInference(model, InferenceConfig(num_points=2048, num_draws=0)).predict(cloud, X_WB)
+
+
+def test_an_ensemble_averages_its_members_mixtures_on_the_same_draws(scene):
+    cloud, *_ = scene
+    a, b = model_aiming_at([0.5, -0.2, 0.3]), model_aiming_at([0.9, 0.2, -0.1], seed=1)
+    config = InferenceConfig(num_points=2048)
+    alone_a = N2MInference(a, config).predict(cloud, X_WB)
+    alone_b = N2MInference(b, config).predict(cloud, X_WB)
+    both = N2MInference([a, b], config).predict(cloud, X_WB)
+    # Every member sees the one draw; the mixtures are aligned and averaged component-wise.
+    single = N2MInference(a, config)
+    points = single.draws(cloud, X_WB)
+    groups = single.model.group(list(points))
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=config.bf16):
+        x = torch.from_numpy(points)
+        members = GMMParams.concatenate([N2MInference(m, config).model(x, groups) for m in (a, b)])
+    expected = members.aligned_to_first().average_over_batch()
+    order = expected.mode_order()[0]
+    mean_B = expected.mode_means(order[None])[0, 0].numpy().astype(np.float64)
+    np.testing.assert_allclose(both.means_W[0], se2_compose(X_WB, mean_B), atol=1e-5)
+    # ... which puts it between the members' own predictions (they aim 0.57 m apart).
+    midpoint = (alone_a.means_W[0, :2] + alone_b.means_W[0, :2]) / 2
+    assert np.linalg.norm(both.means_W[0, :2] - midpoint) < 0.1
+    assert np.linalg.norm(alone_a.means_W[0, :2] - alone_b.means_W[0, :2]) > 0.4
+    # Two copies of one model are that model.
+    twice = N2MInference([a, a], config).predict(cloud, X_WB)
+    np.testing.assert_allclose(twice.X_WB, alone_a.X_WB, atol=1e-6)
+
+
+def test_an_ensemble_must_share_one_grouping():
+    other = build_model(
+        dataclasses.replace(CONFIG, encoder=PointNetConfig(num_points=128, dims=(32, 64)))
+    )
+    with pytest.raises(ValueError, match="group their clouds differently"):
+        N2MInference([model_aiming_at([0.5, 0.0, 0.0]), other])
+    with pytest.raises(ValueError, match="needs a model"):
+        N2MInference([])
+
+
+def test_concatenate_stacks_the_batches_and_refuses_mixed_sizes():
+    def params(batch, k):
+        return GMMParams.from_weights(
+            torch.full((batch, k), 1.0 / k), torch.randn(batch, k, 3), torch.zeros(batch, k, 3, 3)
+        )
+
+    a, b = params(2, 3), params(1, 3)
+    both = GMMParams.concatenate([a, b])
+    assert both.batch_size == 3
+    torch.testing.assert_close(both.means, torch.cat([a.means, b.means]))
+    with pytest.raises(ValueError, match="differ in K"):
+        GMMParams.concatenate([a, params(1, 2)])
