@@ -409,3 +409,38 @@ def test_capture_shift_table_adds_candidates_then_shipped_and_skips_rerendered(t
     ]  # the re-rendered drop evaluation is not a capture-shift figure of what runs
     assert "| 50 (val) | 0.041 m, 300 pairs |" in rows[0]
     assert any("`evaluate big`" in line for line in lines)
+
+
+def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp_path):
+    folder = tmp_path / "artifacts" / "checkpoints" / "ensembles"
+    assert report.ensemble_table(tmp_path)[0].startswith("_No ensemble")
+    summary = {"data": "outputs/n2m_rollouts/pick_s7", "held_out_rollouts": [0, 1, 2],
+               "data_commands": ["collect --seed 7"], "nll_mean": -2.4,
+               "capture_shift_pairs": 150, "capture_shift_at": "every navigation pose",
+               "rendered_capture_shift_prediction_m_median": 0.03,
+               "inference_ms_median": 10.0, "cpu": {"cpu_model": "AMD EPYC"}}  # fmt: skip
+    runs = {
+        "a_alone": ("artifacts/checkpoints/pick.pt", [], 1, 0.048),
+        "b_three": ("artifacts/checkpoints/pick.pt", ["x/view50.pt", "x/de250.pt"], 1, 0.034),
+        "c_draws": ("artifacts/checkpoints/pick.pt", [], 8, 0.042),
+    }
+    for name, (checkpoint, ensemble, draws, shift) in runs.items():
+        _write(folder / f"{name}.eval.json",
+               {"summary": {**summary, "checkpoint": checkpoint, "ensemble": ensemble,
+                            "num_draws": draws, "command": f"evaluate {name}",
+                            "capture_shift_prediction_m_median": shift}})  # fmt: skip
+    _write(folder / "d_elsewhere.eval.json",
+           {"summary": {**summary, "held_out_rollouts": [5], "checkpoint": "p.pt",
+                        "capture_shift_prediction_m_median": 0.01}})  # fmt: skip
+    lines = report.ensemble_table(tmp_path)
+    rows = [line for line in lines if line.startswith("| ")][1:]
+    # 1, 3 and 8 forward passes per prediction; the other scenes' evaluation is not a row.
+    assert [row.split(" | ")[:4] for row in rows] == [
+        ["| a_alone", "pick", "1", "1"],
+        ["| b_three", "pick, view50, de250", "1", "3"],
+        ["| c_draws", "pick", "8", "8"],
+    ]
+    assert "| 0.034 m, 150 pairs | 0.030 m | -2.40 | 10 ms |" in rows[1]
+    assert "same 3 scenes" in " ".join(lines) and "AMD EPYC" in " ".join(lines)
+    assert "- data: `collect --seed 7`" in lines
+    assert lines[-1] == "Left out (other scenes): d_elsewhere."

@@ -348,3 +348,53 @@ def capture_shift_table(root: Path) -> list[str]:
         "",
         *commands,
     ]
+
+
+def ensemble_table(root: Path) -> list[str]:
+    """Test-time averaging on one set of scenes: every evaluation under
+    ``artifacts/checkpoints/ensembles/`` (`n2m.evaluate` with ``--ensemble`` and/or
+    ``--num_draws``), one row each, ordered by the forward passes a prediction costs
+    (checkpoints × draws). All rows are judged on the same scenes and navigation poses; an
+    evaluation of other scenes is left out and named."""
+    paths = sorted((root / "artifacts" / "checkpoints" / "ensembles").glob("*.eval.json"))
+    evaluations = [(path, load_json(path)["summary"]) for path in paths]
+    if not evaluations:
+        return ["_No ensemble evaluations yet._"]
+    first = evaluations[0][1]
+    scenes = (first["data"], first["held_out_rollouts"])
+    runs, other = [], []
+    for path, e in evaluations:
+        name = path.name.removesuffix(".eval.json")
+        if (e["data"], e["held_out_rollouts"]) != scenes:
+            other.append(name)
+            continue
+        members = [e["checkpoint"], *e.get("ensemble", [])]
+        draws = e.get("num_draws", 1)
+        row = (
+            f"| {name} | {', '.join(Path(m).stem for m in members)} | {draws} | "
+            f"{len(members) * draws} | {_capture_median(e)} | "
+            f"{fmt(e.get('rendered_capture_shift_prediction_m_median'), 3, ' m')} | "
+            f"{e['nll_mean']:.2f} | {e['inference_ms_median']:.0f} ms |"
+        )
+        runs.append((len(members) * draws, len(members), name, row, e))
+    runs.sort(key=lambda run: run[:3])
+    cpus = sorted({run[4].get("cpu", {}).get("cpu_model", "unknown CPU") for run in runs})
+    lines = [
+        "N2M alone and averaged at test time over checkpoints (`--ensemble`: every checkpoint",
+        "on the same point draws, all mixtures averaged) and over point draws (`--num_draws`),",
+        f"judged on the same {len(scenes[1])} scenes none of the checkpoints trained on, real",
+        "captures (target ≤ 0.03 m). The re-rendered column is the same check on the views",
+        "re-rendered from S at both poses, the training input. Inference times are those the",
+        f"evaluation measured ({', '.join(cpus)}, not the bench), for the cost ratio.",
+        "",
+        "| run | checkpoints | draws | forward passes | capture shift 0.3 m → moves | "
+        "re-rendered | NLL (real) | inference |",
+        "|---|---|---|---|---|---|---|---|",
+        *[run[3] for run in runs],
+        "",
+        *[f"- data: `{command}`" for command in first.get("data_commands", [])],
+        *[f"- {run[2]}: `{run[4].get('command', '')}`" for run in runs],
+    ]
+    if other:
+        lines += ["", f"Left out (other scenes): {', '.join(other)}."]
+    return lines

@@ -41,6 +41,7 @@ from n2m_drake.experiments.closed_loop_tables import (
 )
 from n2m_drake.experiments.n2m_tables import (
     capture_shift_table,
+    ensemble_table,
     load_json,
     n2m_table,
     pretraining_table,
@@ -197,6 +198,7 @@ def render(root: Path = REPO_ROOT) -> str:
     lines += ["", "### N2M: self-supervised pretraining ablation", "", *pretraining_table(root)]
     lines += ["", "### N2M: training views, re-rendered vs simulated", "", *view_source_table(root)]
     lines += ["", "### N2M: capture shift vs training rollouts", "", *capture_shift_table(root)]
+    lines += ["", "### N2M: ensembles and point draws (capture shift)", "", *ensemble_table(root)]
     lines += ["", "### Reposition, then manipulate (closed loop)", "", *reposition_table(root)]
     lines += ["", "### Benchmark: predictors × policies over seeds", "", *benchmark_table(root)]
     lines += ["", "### Studies: data efficiency, generalization, ablations", ""]

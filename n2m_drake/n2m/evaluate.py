@@ -26,6 +26,10 @@ Reported:
   scene is captured 0.3 m to either side of each navigation pose (the capture-pose leak
   check: a model that reads where the cloud was taken from moves with it; sides the robot
   cannot stand at or does not see the target from are left out);
+  ``rendered_capture_shift_prediction_m_median``: the same moves between views re-rendered
+  from S at both poses (the training input): about the real figure when the network is no
+  more consistent across the views it was trained on, far below it when what moves the
+  prediction is the real camera's difference from the rendering;
   ``capture_shift_prediction_m_median_ci95``: a seeded bootstrap 95 % interval of that median,
   resampling held-out rollouts (their pairs share a scene) (``capture_shift_prediction_m``,
   ``_along_offset_m``, ``_sigma_m``, ``_rollout``: every pair's move, its signed part along
@@ -61,6 +65,8 @@ from pathlib import Path
 import numpy as np
 
 from n2m_drake.cli import UserError, check_output_file, positive_int, run_main
+from n2m_drake.cpu import cpu_info
+from n2m_drake.n2m.capture_shift import capture_shift_summary, capture_shifts
 from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.render import RenderParams, SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
@@ -69,7 +75,6 @@ from n2m_drake.n2m.model import load_checkpoint
 from n2m_drake.n2m.pose_metrics import (
     gap,
     in_task_frame,
-    median_ci95,
     mode_covariance_W,
     move_in_spread,
     nearest_reference,
@@ -79,12 +84,10 @@ from n2m_drake.n2m.pose_metrics import (
 from n2m_drake.policies.rollout import (
     build_rollout,
     place_robot,
-    start_in_collision,
     task_area_poses,
 )
 from n2m_drake.runs import write_json
 from n2m_drake.tasks import make_task
-from n2m_drake.tasks.regions import offset_pose
 
 
 def _augment_config(extra: dict) -> AugmentConfig:
@@ -96,46 +99,10 @@ def _augment_config(extra: dict) -> AugmentConfig:
 
 
 EVAL_STREAM = 41
-SHIFT_M = 0.3
 
 
 def _label_mode(rollout, reference_W: np.ndarray) -> int:
     return nearest_reference(reference_W, rollout.X_WB)
-
-
-def _capture_shifts(
-    task, station, context, inference, nav, base, p_WTarget, seed, reference_W
-) -> list[dict]:
-    """The capture-pose check at one navigation pose: the same scene captured `SHIFT_M` to
-    either side of `nav` should give (nearly) the same world pose as `base`, the prediction
-    from `nav` (a side the robot cannot stand at, or from which the camera does not see the
-    target, is left out). Per side: the move (m), measured against `base`'s mode
-    (`move_in_spread`), its signed part along the offset (a leak follows it) and whether the
-    chosen pose stayed at the same reference's mode (a task with two modes may switch to the
-    other, as good a pose, which is no leak). Leaves the robot at the last side tried (the
-    task state reset as trial `seed`'s, as at `nav`)."""
-    base_covariance_W = mode_covariance_W(base, nav)
-    out = []
-    for side in (-1.0, 1.0):
-        moved = offset_pose(nav, 0.0, side * SHIFT_M)
-        place_robot(task, station, context, moved, seed)
-        if (
-            start_in_collision(station, context) is not None
-            or station.target_visibility(context, p_WTarget) is not None
-        ):
-            continue
-        shifted = inference.predict(station.capture_cloud(context), moved)
-        move_W = shifted.X_WB[:2] - base.X_WB[:2]
-        out.append(
-            {
-                "move_m": gap(shifted.X_WB, base.X_WB)[0],
-                "spread": move_in_spread(move_W, base_covariance_W),
-                "along_offset_m": float(np.dot(move_W, (moved[:2] - nav[:2]) / SHIFT_M)),
-                "same_mode": nearest_reference(reference_W, shifted.X_WB)
-                == nearest_reference(reference_W, base.X_WB),
-            }
-        )
-    return out
 
 
 def _split(checkpoint: Path) -> dict:
@@ -199,8 +166,7 @@ def evaluate(
             f"validation split: {sorted(held_out) or 'none'}){hint}"
         )
     task = make_task(manifest["task"])
-    rows, shifts, follows, sigmas, shift_spreads, shift_rollouts = [], [], [], [], [], []
-    same_modes = []
+    rows, pairs = [], []
     for rollout in loaded_successes:
         if rollout.index not in held_out:
             continue
@@ -221,12 +187,16 @@ def evaluate(
             task, station, context, rng, views, _label_mode(rollout, reference_W), rollout.seed
         )
         renderer = SceneRenderer(rollout.cloud.xyz, rollout.camera, augment.render)
+
+        def render_predict(X_WB, cloud=rollout.cloud, renderer=renderer):
+            """The prediction from the view of S re-rendered at X_WB (the training input)."""
+            return inference.predict(cloud.select(renderer.render(X_WB[None]).indices[0]), X_WB)
+
         p_WTarget = task.target_position(station, context)
         for k, nav in enumerate(navs):
             place_robot(task, station, context, nav, rollout.seed)
             real = inference.predict(station.capture_cloud(context), nav)
-            rendered_view = rollout.cloud.select(renderer.render(nav[None]).indices[0])
-            rendered = inference.predict(rendered_view, nav)
+            rendered = render_predict(nav)
             row = {"rollout": rollout.index, "view": k, "navigation_pose": nav.tolist()}
             row["nll"] = float(real.nll_W(rollout.X_WB[None], nav)[0])
             row.update(pose_errors(rollout, real.X_WB, all_success_T, reference_W))
@@ -255,16 +225,12 @@ def evaluate(
             row.update(spread(covariance_W))
             row["inference_ms"] = real.timing_ms["total"]
             rows.append(row)
-            moves = _capture_shifts(
-                task, station, context, inference, nav, real, p_WTarget, rollout.seed, reference_W
-            )
-            for shift in moves:
-                shifts.append(shift["move_m"])
-                shift_spreads.append(shift["spread"])
-                follows.append(shift["along_offset_m"])
-                same_modes.append(shift["same_mode"])
-                sigmas.append(row["mode_sigma_m"])
-                shift_rollouts.append(rollout.index)
+            moves = capture_shifts(
+                task, station, context, inference, nav, real, p_WTarget, rollout.seed,
+                reference_W, (render_predict, rendered),
+            )  # fmt: skip
+            for move in moves:
+                pairs.append(move | {"sigma_m": row["mode_sigma_m"], "rollout": rollout.index})
 
     def med(key):
         return float(statistics.median(row[key] for row in rows))
@@ -273,6 +239,8 @@ def evaluate(
         "task": loaded.extra.get("task"),
         "checkpoint": str(checkpoint),
         "data": str(data),
+        "data_commands": manifest.get("commands", []),  # how --data was collected
+        "cpu": cpu_info(),  # inference_ms_median was measured on it
         "input": "real head-camera captures at navigation poses (rendered_*: S re-rendered "
         "at the same poses, the training input)",
         "rollouts": rollouts,
@@ -283,32 +251,7 @@ def evaluate(
         "rendered_nll_mean": float(np.mean([row["rendered_nll"] for row in rows])),
         "render_gap_m_median": med("render_gap_m"),
         "render_gap_deg_median": med("render_gap_deg"),
-        "capture_shift_m": SHIFT_M,
-        "capture_shift_prediction_m_median": float(np.median(shifts)) if shifts else None,
-        "capture_shift_prediction_m_median_ci95": median_ci95(shifts, shift_rollouts),
-        "capture_shift_pairs": len(shifts),
-        "capture_shift_at": "every navigation pose",  # before: the first of each rollout
-        "capture_shift_prediction_m": [float(v) for v in shifts],
-        "capture_shift_along_offset_m": [float(v) for v in follows],
-        "capture_shift_sigma_m": [float(v) for v in sigmas],
-        "capture_shift_rollout": [int(v) for v in shift_rollouts],
-        "capture_shift_along_offset_m_mean": float(np.mean(follows)) if follows else None,
-        "capture_shift_same_mode": [bool(v) for v in same_modes],
-        "capture_shift_mode_switch_fraction": (
-            float(1.0 - np.mean(same_modes)) if same_modes else None
-        ),
-        "capture_shift_along_offset_m_mean_same_mode": (
-            float(np.mean(np.asarray(follows)[same_modes])) if any(same_modes) else None
-        ),
-        "capture_shift_in_sigmas_median": (
-            float(np.median(np.divide(shifts, sigmas))) if shifts else None
-        ),
-        "capture_shift_mahalanobis_median": (
-            float(np.median([m for m, _ in shift_spreads])) if shifts else None
-        ),
-        "capture_shift_across_m_median": (
-            float(np.median([a for _, a in shift_spreads])) if shifts else None
-        ),
+        **capture_shift_summary(pairs),
         "render_gap_mahalanobis_median": med("render_gap_mahalanobis"),
         "render_gap_across_m_median": med("render_gap_across_m"),
         "mode_sigma_m_median": med("mode_sigma_m"),

@@ -6,7 +6,7 @@ of heavy imports so that loading a scenario stays fast.
 """
 
 import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass
@@ -48,12 +48,17 @@ class N2M:
         seed: seeds the point draw and the sampler.
         num_draws: point draws of the capture run as one batch, their mixtures averaged
             (`n2m.inference.InferenceConfig.num_draws`; 1: the training-time input).
+        ensemble: more checkpoints of the same task (and grouping) run beside `checkpoint`
+            on the same draws, all mixtures averaged: a steadier prediction (the capture
+            shift) for one more forward pass each (the README's capture-shift table, rows
+            "ensemble"). Empty: `checkpoint` alone.
     """
 
     checkpoint: str = ""
     num_samples: int = 100
     seed: int = 0
     num_draws: int = 1
+    ensemble: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -34,9 +34,13 @@ class N2MPredictor:
         self.config = config
         path = repo_path(config.checkpoint)
         loaded = load_checkpoint(path)
-        trained_for = loaded.extra.get("task")
-        if task is not None and trained_for is not None and trained_for not in stages(task):
-            raise ValueError(f"{path} was trained for task {trained_for!r}, not {task!r}")
+        members = [loaded] + [load_checkpoint(repo_path(p)) for p in config.ensemble]
+        for member_path, member in zip([path, *config.ensemble], members, strict=True):
+            trained_for = member.extra.get("task")
+            if task is not None and trained_for is not None and trained_for not in stages(task):
+                raise ValueError(
+                    f"{member_path} was trained for task {trained_for!r}, not {task!r}"
+                )
         inference = InferenceConfig.for_checkpoint(
             loaded.extra,
             num_samples=config.num_samples,
@@ -44,7 +48,7 @@ class N2MPredictor:
             num_draws=config.num_draws,
         )
         self.checkpoint = path
-        self.inference = N2MInference(loaded.model, inference)
+        self.inference = N2MInference([member.model for member in members], inference)
 
     def predict(self, observation: Observation) -> PosePrediction:
         t0 = time.perf_counter()

@@ -192,6 +192,10 @@ def test_capture_shift_check_catches_a_model_that_reads_the_capture_pose(pick_ro
     assert summary["mode_sigma_m_median"] == pytest.approx(0.05, rel=0.05)
     assert summary["capture_shift_in_sigmas_median"] == pytest.approx(6.0, rel=0.1)
     assert summary["capture_shift_mahalanobis_median"] == pytest.approx(6.0, rel=0.1)
+    # The views re-rendered from S at the same poses move it just as far (the leak is the
+    # model's, not the real camera's), pair for pair.
+    assert summary["rendered_capture_shift_prediction_m_median"] == pytest.approx(0.3, abs=0.02)
+    assert len(summary["rendered_capture_shift_prediction_m"]) == summary["capture_shift_pairs"]
 
 
 def test_moves_are_measured_against_the_modes_world_frame_shape():

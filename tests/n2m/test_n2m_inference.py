@@ -332,3 +332,23 @@ def test_concatenate_stacks_the_batches_and_refuses_mixed_sizes():
     torch.testing.assert_close(both.means, torch.cat([a.means, b.means]))
     with pytest.raises(ValueError, match="differ in K"):
         GMMParams.concatenate([a, params(1, 2)])
+
+
+def test_predictor_ensemble_runs_every_checkpoint_and_checks_each_task(tmp_path, scene):
+    cloud, *_ = scene
+    a = write_checkpoint(tmp_path / "a.pt")
+    b = write_checkpoint(tmp_path / "b.pt", model=model_aiming_at([0.2, 0.3, 0.0], seed=1))
+    config = N2M(checkpoint=str(tmp_path / "a.pt"), ensemble=[str(tmp_path / "b.pt")])
+    prediction = make_predictor(config, task="synthetic").predict(Observation(cloud, X_WB))
+    expected = N2MInference([a, b], InferenceConfig(num_points=2048)).predict(cloud, X_WB)
+    np.testing.assert_allclose(prediction.X_WB, expected.X_WB, atol=1e-9)
+    mode_W = prediction.diagnostics["best_mode_W"]
+    np.testing.assert_allclose(mode_W, expected.means_W[0], atol=1e-9)
+    alone = N2MInference(a, InferenceConfig(num_points=2048)).predict(cloud, X_WB)
+    assert np.linalg.norm(mode_W[:2] - alone.means_W[0, :2]) > 0.2  # b pulls it 0.29 m
+    write_checkpoint(tmp_path / "c.pt", task="close_door")
+    with pytest.raises(ValueError, match=r"c.pt was trained for task 'close_door'"):
+        make_predictor(
+            N2M(checkpoint=str(tmp_path / "a.pt"), ensemble=[str(tmp_path / "c.pt")]),
+            task="synthetic",
+        )
