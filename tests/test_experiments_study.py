@@ -22,9 +22,18 @@ def test_data_efficiency_trains_every_count_with_every_seed():
     assert len(runs) == 5 * 3 and len({v.name for v in runs}) == 15
     assert runs[6].name == "data_efficiency_10_s1"
     assert runs[6].train_args == ("--max_rollouts", "10", "--seed", "1")
-    # Unseeded studies train each value once; --quick keeps the first two values, one seed.
-    assert [v.value for v in study.variants("viewpoints", 3, False)] == [
-        "0", "10", "30", "100", "300", "1000"]  # fmt: skip
+    # Ablations train each value once unless --seeds says more; then seed 0 keeps the name
+    # its runs always had; --quick keeps the first two values, one seed.
+    assert [v.name for v in study.variants("viewpoints", None, False)] == [
+        f"viewpoints_{m}" for m in ("0", "10", "30", "100", "300", "1000")]  # fmt: skip
+    two = study.variants("positional", 2, False)
+    assert [(v.name, v.seed) for v in two] == [
+        ("positional_on", 0), ("positional_off", 0), ("positional_on_s1", 1),
+        ("positional_off_s1", 1)]  # fmt: skip
+    assert two[3].train_args[-2:] == ("--seed", "1")
+    assert len(study.variants("data_efficiency", None, False)) == 5 * 3  # seeded: 3 by default
+    assert study.study_seeds("encoder", None, False) == 1
+    assert study.study_seeds("encoder", 2, True) == 1
     quick = study.variants("data_efficiency", 3, quick=True)
     assert [(v.value, v.seed) for v in quick] == [("5", 0), ("10", 0)]
     off = study.variants("positional", 1, False)[1]

@@ -93,11 +93,13 @@ from n2m_drake.experiments.n2m_tables import load_json
 from n2m_drake.experiments.reposition_resume import SCENE_KEYS
 from n2m_drake.experiments.study_report import plot, table, without_values
 from n2m_drake.experiments.study_spec import (
+    DEFAULT_SEEDS,
     STUDY_NAMES,
     Variant,
     check_values,
     evaluation_scenes,
     studies,
+    study_seeds,
     variants,
 )
 from n2m_drake.experiments.study_train import (
@@ -252,7 +254,7 @@ def run(args, command: str, study_command: str | None = None) -> dict:
         "test_scenes": scenes.params(),
         "numeric": spec.numeric,
         "trials": trials,
-        "seeds": 1 if args.quick or not spec.seeded else args.seeds,
+        "seeds": study_seeds(args.study, args.seeds, args.quick),
         "policy": policy,
         "train_args": args.train_args,
         "quick": args.quick,
@@ -296,7 +298,11 @@ def main(argv=None) -> int:
     parser.add_argument("--study", required=True, choices=STUDY_NAMES)
     parser.add_argument("--task", required=True, choices=task_names())
     parser.add_argument("--data", type=Path, required=True, help="rollouts (n2m.data.collect)")
-    parser.add_argument("--seeds", type=positive_int, default=3, help="per value, seeded studies")
+    parser.add_argument(
+        "--seeds", type=positive_int, default=None,
+        help=f"training seeds per value (default: {DEFAULT_SEEDS} for data_efficiency and "
+        "generalization, 1 for the ablations)",
+    )  # fmt: skip
     parser.add_argument("--trials", type=positive_int, default=50, help="per run")
     parser.add_argument("--values", nargs="+", help="only these values of the studied factor")
     parser.add_argument("--train_args", default="", help="n2m.train flags shared by every run")

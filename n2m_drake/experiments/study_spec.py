@@ -27,7 +27,7 @@ class Study:
     values: tuple[str, ...]
     flags: dict  # value -> n2m.train flags
     numeric: bool = False  # values on a log axis (counts)
-    seeded: bool = False  # one run per --seeds (else one)
+    seeded: bool = False  # default: --seeds runs per value (else one; --seeds N gives N)
 
 
 def studies(pretrained: str | None) -> dict[str, Study]:
@@ -68,18 +68,35 @@ def studies(pretrained: str | None) -> dict[str, Study]:
 STUDY_NAMES = tuple(studies(None))
 
 
-def variants(study: str, seeds: int, quick: bool, pretrained: str | None = None) -> list[Variant]:
+def study_seeds(study: str, seeds: int | None, quick: bool) -> int:
+    """Training seeds per value: `seeds` (``--seeds``) when given, else 3 for a seeded study
+    (data efficiency, generalization) and 1 for an ablation; 1 with ``--quick``."""
+    if quick:
+        return 1
+    if seeds is not None:
+        return seeds
+    return DEFAULT_SEEDS if studies(None)[study].seeded else 1
+
+
+DEFAULT_SEEDS = 3
+
+
+def variants(
+    study: str, seeds: int | None, quick: bool, pretrained: str | None = None
+) -> list[Variant]:
     """The study's training runs, in order: every value with seed 0, then every value with
     seed 1, … (an interrupted study has a whole curve at the first seeds, not a few values at
-    every seed)."""
+    every seed); `seeds` as in `study_seeds`. An ablation's seed-0 run is named by its value
+    alone (``viewpoints_300``; later seeds ``viewpoints_300_s1``), a seeded study's every run
+    with its seed."""
     spec = studies(pretrained)[study]
     if study == "pretrained" and not pretrained:
         raise UserError("--study pretrained needs --pretrained ENCODER.pt (from n2m.pretrain)")
     values = spec.values[:2] if quick else spec.values
-    seed_list = range(1 if quick or not spec.seeded else seeds)
+    seed_list = range(study_seeds(study, seeds, quick))
     return [
         Variant(
-            f"{study}_{value}" + (f"_s{k}" if spec.seeded else ""),
+            f"{study}_{value}" + (f"_s{k}" if spec.seeded or k > 0 else ""),
             value,
             k,
             (*spec.flags[value], "--seed", str(k)),
