@@ -483,3 +483,14 @@ def test_a_run_cut_short_leaves_a_table_of_what_it_finished(tmp_path, rollout_fa
     table = (out / "table.md").read_text()  # written with the results, not only at the end
     assert "| on | 1 |" in table and "| off |" not in table
     assert (out / "success.png").stat().st_size > 0
+
+
+def test_a_run_with_fewer_seeds_than_its_results_is_refused(tmp_path, rollout_factory,
+                                                           monkeypatch):  # fmt: skip
+    # Its results.json would list only this run's seeds: the others' rows would be lost.
+    rollout_factory(tmp_path / "data", 3, task="pick")
+    monkeypatch.setattr(study.reposition, "run", _fake_reposition([]))
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "results.json").write_text(json.dumps({"seeds": 2, "runs": []}))
+    with pytest.raises(UserError, match="holds 2 seeds per value .* pass --seeds 2"):
+        study.main(_argv("positional", tmp_path / "data", tmp_path / "out"))

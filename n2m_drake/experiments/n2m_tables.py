@@ -5,6 +5,7 @@ closed-loop tables: `closed_loop_tables`)."""
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 
@@ -354,35 +355,42 @@ def ensemble_table(root: Path) -> list[str]:
     """Test-time averaging on one set of scenes: every evaluation under
     ``artifacts/checkpoints/ensembles/`` (`n2m.evaluate` with ``--ensemble`` and/or
     ``--num_draws``), one row each, ordered by the forward passes a prediction costs
-    (checkpoints × draws). All rows are judged on the same scenes and navigation poses; an
-    evaluation of other scenes is left out and named."""
+    (checkpoints × draws × frames). All rows are judged on the same scenes and navigation
+    poses (those most of the evaluations share: data, rollouts, views per rollout, seed); an
+    evaluation of others is left out and named."""
     paths = sorted((root / "artifacts" / "checkpoints" / "ensembles").glob("*.eval.json"))
     evaluations = [(path, load_json(path)["summary"]) for path in paths]
     if not evaluations:
         return ["_No ensemble evaluations yet._"]
-    first = evaluations[0][1]
-    scenes = (first["data"], first["held_out_rollouts"])
+
+    def where(e: dict) -> str:
+        return json.dumps([e["data"], e["held_out_rollouts"], e.get("views"), e.get("seed")])
+
+    scenes = Counter(where(e) for _, e in evaluations).most_common(1)[0][0]
+    first = next(e for _, e in evaluations if where(e) == scenes)
     runs, other = [], []
     for path, e in evaluations:
         name = path.name.removesuffix(".eval.json")
-        if (e["data"], e["held_out_rollouts"]) != scenes:
+        if where(e) != scenes:
             other.append(name)
             continue
         members = [e["checkpoint"], *e.get("ensemble", [])]
         draws = e.get("num_draws", 1)
+        passes = len(members) * draws * e.get("num_frames", 1)
         row = (
             f"| {name} | {', '.join(Path(m).stem for m in members)} | {draws} | "
-            f"{len(members) * draws} | {_capture_median(e)} | "
+            f"{passes} | {_capture_median(e)} | "
             f"{fmt(e.get('rendered_capture_shift_prediction_m_median'), 3, ' m')} | "
             f"{e['nll_mean']:.2f} | {e['inference_ms_median']:.0f} ms |"
         )
-        runs.append((len(members) * draws, len(members), name, row, e))
+        runs.append((passes, len(members), name, row, e))
     runs.sort(key=lambda run: run[:3])
     cpus = sorted({run[4].get("cpu", {}).get("cpu_model", "unknown CPU") for run in runs})
     lines = [
         "N2M alone and averaged at test time over checkpoints (`--ensemble`: every checkpoint",
         "on the same point draws, all mixtures averaged) and over point draws (`--num_draws`),",
-        f"judged on the same {len(scenes[1])} scenes none of the checkpoints trained on, real",
+        f"judged on the same {len(first['held_out_rollouts'])} scenes none of the checkpoints "
+        "trained on, real",
         "captures (target ≤ 0.03 m). The re-rendered column is the same check on the views",
         "re-rendered from S at both poses, the training input. Inference times are those the",
         f"evaluation measured ({', '.join(cpus)}, not the bench), for the cost ratio.",

@@ -226,6 +226,13 @@ def run(args, command: str, study_command: str | None = None) -> dict:
     data = fingerprint(manifest)
     for variant in planned:  # every refusal (flags, a changed earlier run) before any work
         check_stamp(variant, args, out_dir, data)
+    seeds = study_seeds(args.study, args.seeds, args.quick)
+    stored = (load_json(out_dir / "results.json") or {}).get("seeds", 0)
+    if stored > seeds:  # its results.json would list only this run's seeds
+        raise UserError(
+            f"{out_dir / 'results.json'} holds {stored} seeds per value and this run plans "
+            f"{seeds}; pass --seeds {stored} (or another --output_dir)"
+        )
     scenes = evaluation_scenes(args.study, args.data, args.quick)
     common = {
         "workers": args.workers,
@@ -254,7 +261,7 @@ def run(args, command: str, study_command: str | None = None) -> dict:
         "test_scenes": scenes.params(),
         "numeric": spec.numeric,
         "trials": trials,
-        "seeds": study_seeds(args.study, args.seeds, args.quick),
+        "seeds": seeds,
         "policy": policy,
         "train_args": args.train_args,
         "quick": args.quick,

@@ -68,6 +68,9 @@ def studies(pretrained: str | None) -> dict[str, Study]:
 STUDY_NAMES = tuple(studies(None))
 
 
+DEFAULT_SEEDS = 3
+
+
 def study_seeds(study: str, seeds: int | None, quick: bool) -> int:
     """Training seeds per value: `seeds` (``--seeds``) when given, else 3 for a seeded study
     (data efficiency, generalization) and 1 for an ablation; 1 with ``--quick``."""
@@ -76,9 +79,6 @@ def study_seeds(study: str, seeds: int | None, quick: bool) -> int:
     if seeds is not None:
         return seeds
     return DEFAULT_SEEDS if studies(None)[study].seeded else 1
-
-
-DEFAULT_SEEDS = 3
 
 
 def variants(

@@ -70,8 +70,8 @@ from n2m_drake.n2m.capture_shift import capture_shift_summary, capture_shifts
 from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.render import RenderParams, SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
+from n2m_drake.n2m.ensemble import load_ensemble
 from n2m_drake.n2m.inference import InferenceConfig, N2MInference
-from n2m_drake.n2m.model import load_checkpoint
 from n2m_drake.n2m.pose_metrics import (
     gap,
     in_task_frame,
@@ -133,10 +133,19 @@ def evaluate(
     checkpoints run beside `checkpoint` on the same draws, all mixtures averaged (the
     augmentation and settings are `checkpoint`'s; ``unseen`` leaves out the rollouts any of
     them trained or validated on, ``val`` is `checkpoint`'s validation split)."""
-    loaded = load_checkpoint(checkpoint)
+    if ensemble and rollouts == "val":
+        raise UserError(
+            "--rollouts val with --ensemble: the validation split is the first checkpoint's, "
+            "and the others may have trained on it; use --rollouts unseen or all"
+        )
+    try:
+        members = load_ensemble([checkpoint, *ensemble])
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    loaded = members[0]
     augment = _augment_config(loaded.extra)
     inference = N2MInference(
-        [loaded.model] + [load_checkpoint(path).model for path in ensemble],
+        [member.model for member in members],
         InferenceConfig.for_checkpoint(
             loaded.extra,
             num_draws=num_draws,
@@ -257,6 +266,8 @@ def evaluate(
         "mode_sigma_m_median": med("mode_sigma_m"),
         "mode_sigma_minor_m_median": med("mode_sigma_minor_m"),
         "mode_sigma_major_m_median": med("mode_sigma_major_m"),
+        "views": views,
+        "seed": seed,
         "num_draws": num_draws,
         "ensemble": [str(path) for path in ensemble],
         "num_frames": num_frames,

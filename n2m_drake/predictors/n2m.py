@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
+from n2m_drake.n2m.ensemble import load_ensemble
 from n2m_drake.n2m.inference import InferenceConfig, N2MInference
-from n2m_drake.n2m.model import load_checkpoint
 from n2m_drake.paths import repo_path
 from n2m_drake.predictors.base import Observation, PosePrediction
 from n2m_drake.predictors.config import N2M
@@ -33,14 +33,12 @@ class N2MPredictor:
             raise ValueError("N2MPredictor needs config.checkpoint")
         self.config = config
         path = repo_path(config.checkpoint)
-        loaded = load_checkpoint(path)
-        members = [loaded] + [load_checkpoint(repo_path(p)) for p in config.ensemble]
-        for member_path, member in zip([path, *config.ensemble], members, strict=True):
-            trained_for = member.extra.get("task")
-            if task is not None and trained_for is not None and trained_for not in stages(task):
-                raise ValueError(
-                    f"{member_path} was trained for task {trained_for!r}, not {task!r}"
-                )
+        # The ensemble's checkpoints share the first's task (and input): `load_ensemble`.
+        members = load_ensemble([path, *(repo_path(p) for p in config.ensemble)])
+        loaded = members[0]
+        trained_for = loaded.extra.get("task")
+        if task is not None and trained_for is not None and trained_for not in stages(task):
+            raise ValueError(f"{path} was trained for task {trained_for!r}, not {task!r}")
         inference = InferenceConfig.for_checkpoint(
             loaded.extra,
             num_samples=config.num_samples,

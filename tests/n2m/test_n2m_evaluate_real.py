@@ -295,3 +295,14 @@ def test_an_ensembles_unseen_rollouts_are_those_no_member_used(
     second.with_suffix(".metrics.json").unlink()
     with pytest.raises(UserError, match="b.metrics.json"):
         evaluate_module.evaluate(first, pick_rollouts, "unseen", views=1, ensemble=[second])
+
+
+def test_an_ensemble_is_refused_on_a_validation_split_or_when_it_does_not_fit(
+    pick_rollouts, tiny_n2m_checkpoint, tmp_path
+):
+    with pytest.raises(UserError, match="--rollouts val with --ensemble"):
+        evaluate_module.evaluate(tiny_n2m_checkpoint, pick_rollouts, "val", ensemble=[tmp_path])
+    with pytest.raises(UserError, match="lists a checkpoint twice"):
+        evaluate_module.evaluate(
+            tiny_n2m_checkpoint, pick_rollouts, "all", ensemble=[tiny_n2m_checkpoint]
+        )

@@ -347,8 +347,50 @@ def test_predictor_ensemble_runs_every_checkpoint_and_checks_each_task(tmp_path,
     alone = N2MInference(a, InferenceConfig(num_points=2048)).predict(cloud, X_WB)
     assert np.linalg.norm(mode_W[:2] - alone.means_W[0, :2]) > 0.2  # b pulls it 0.29 m
     write_checkpoint(tmp_path / "c.pt", task="close_door")
-    with pytest.raises(ValueError, match=r"c.pt was trained for task 'close_door'"):
+    with pytest.raises(ValueError, match=r"c.pt differs from .*a.pt in task"):
         make_predictor(
             N2M(checkpoint=str(tmp_path / "a.pt"), ensemble=[str(tmp_path / "c.pt")]),
             task="synthetic",
         )
+
+
+def test_an_ensemble_with_frames_and_draws_is_its_members_in_any_order(scene):
+    cloud, *_ = scene
+    a, b = model_aiming_at([0.5, -0.2, 0.3]), model_aiming_at([0.9, 0.2, -0.1], seed=1)
+    config = InferenceConfig(num_points=2048, num_draws=2, num_frames=3)
+    alone = N2MInference(a, config).predict(cloud, X_WB)
+    twice = N2MInference([a, a], config).predict(cloud, X_WB)
+    np.testing.assert_allclose(twice.means_W, alone.means_W, atol=1e-5)
+    ab = N2MInference([a, b], config).predict(cloud, X_WB)
+    ba = N2MInference([b, a], config).predict(cloud, X_WB)
+    np.testing.assert_allclose(ab.means_W, ba.means_W, atol=1e-5)
+    # Each member's rows keep their own frames: the ensemble is the mean of the members' own
+    # frame-and-draw averages (a frame given to the other member's row moves it ~2.5 cm).
+    alone_b = N2MInference(b, config).predict(cloud, X_WB)
+    midpoint = (alone.means_W[0, :2] + alone_b.means_W[0, :2]) / 2
+    np.testing.assert_allclose(ab.means_W[0, :2], midpoint, atol=1e-4)
+
+
+def test_load_ensemble_refuses_members_that_do_not_fit(tmp_path):
+    from n2m_drake.n2m.ensemble import load_ensemble
+
+    write_checkpoint(tmp_path / "a.pt")
+    write_checkpoint(tmp_path / "b.pt", model=model_aiming_at([0.2, 0.3, 0.0], seed=1))
+    assert len(load_ensemble([tmp_path / "a.pt", tmp_path / "b.pt"])) == 2
+    with pytest.raises(ValueError, match="twice"):
+        load_ensemble([tmp_path / "a.pt", tmp_path / "sub" / ".." / "a.pt"])
+    write_checkpoint(tmp_path / "door.pt", task="close_door")
+    with pytest.raises(ValueError, match="in task"):
+        load_ensemble([tmp_path / "a.pt", tmp_path / "door.pt"])
+    model = model_aiming_at([0.7, 0.0, 0.0])
+    augment = dataclasses.asdict(AugmentConfig(num_points=2048, crop_radius_m=2.0))
+    save_checkpoint(tmp_path / "crop.pt", model, CONFIG, {"task": "synthetic", "augment": augment})
+    with pytest.raises(ValueError, match="in crop_radius_m"):
+        load_ensemble([tmp_path / "a.pt", tmp_path / "crop.pt"])
+    two = dataclasses.replace(CONFIG, head=dataclasses.replace(CONFIG.head, num_components=2))
+    augment = dataclasses.asdict(AugmentConfig(num_points=2048))
+    save_checkpoint(
+        tmp_path / "k2.pt", build_model(two), two, {"task": "synthetic", "augment": augment}
+    )
+    with pytest.raises(ValueError, match="in num_components"):
+        load_ensemble([tmp_path / "a.pt", tmp_path / "k2.pt"])
