@@ -33,6 +33,7 @@ import shlex
 from pathlib import Path
 
 from n2m_drake.cli import UserError, run_main
+from n2m_drake.experiments.capture_shift_tables import capture_shift_table, ensemble_table
 from n2m_drake.experiments.closed_loop_tables import (
     benchmark_table,
     demo_seeds_table,
@@ -40,8 +41,6 @@ from n2m_drake.experiments.closed_loop_tables import (
     sequence_table,
 )
 from n2m_drake.experiments.n2m_tables import (
-    capture_shift_table,
-    ensemble_table,
     load_json,
     n2m_table,
     pretraining_table,
