@@ -18,7 +18,9 @@
    capture-shift median 0.050 m at 1 draw, 0.044 m at 2, 0.043 m at 4) for 1.6× / 2.7× the
    forward time, so the default is 1. `num_frames` > 1 likewise presents the draws in base
    frames displaced by a few cm and degrees and averages the predictions mapped back to B
-   (`n2m.frames`); it steadies them no more.
+   (`n2m.frames`); it steadies them no more. Given several models (an ensemble, loaded and
+   checked by `n2m.ensemble.load_ensemble`), every one runs on the same draws and all their
+   mixtures are averaged alike.
 3. **sampling** — candidate poses: the mode means by decreasing weight, then (only when no
    mean is free) `num_samples` draws from the mixture ordered by decreasing density, then
    (only when none of those is free either) a round of `num_samples` draws from the mixture
