@@ -159,8 +159,8 @@ def evaluate(
     loaded_successes = [load_rollout(data / e["file"]) for e in successes]
     all_success_T = np.stack([in_task_frame(r, r.X_WB[None])[0] for r in loaded_successes])
     if rollouts in ("val", "unseen"):
-        members = (checkpoint, *ensemble) if rollouts == "unseen" else (checkpoint,)
-        splits = [_split(path) for path in members]
+        judged = (checkpoint, *ensemble) if rollouts == "unseen" else (checkpoint,)
+        splits = [_split(path) for path in judged]
         if rollouts == "val":
             held_out = set(splits[0]["val_rollouts"])
         else:  # the directory's rollouts that no run trained or validated on

@@ -47,10 +47,9 @@ import torch
 
 from n2m_drake.cpu import native_bf16, torch_threads
 from n2m_drake.n2m.data.augment import se2_apply, se2_compose, se2_inverse
-from n2m_drake.n2m.ensemble import load_ensemble
 from n2m_drake.n2m.frames import frames_B, in_frames
 from n2m_drake.n2m.gmm import GMMParams
-from n2m_drake.n2m.model import N2MNet
+from n2m_drake.n2m.model import N2MNet, load_checkpoint
 from n2m_drake.perception.cloud import PointCloudXYZRGB
 from n2m_drake.perception.filters import VoxelGrid, grid_inlier_mask, workspace_mask
 from n2m_drake.perception.occupancy import Footprint, FootprintChecker, OccupancyGrid
@@ -242,15 +241,11 @@ class N2MInference:
         self.footprint = footprint or Footprint()
 
     @classmethod
-    def from_checkpoint(
-        cls, path, config: InferenceConfig | None = None, ensemble: Sequence = ()
-    ) -> N2MInference:
-        """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`),
-        and the `ensemble` checkpoints run beside it (checked to fit: `load_ensemble`);
-        without `config`, with the settings the first was trained with (`for_checkpoint`)."""
-        members = load_ensemble([path, *ensemble])
-        config = config or InferenceConfig.for_checkpoint(members[0].extra)
-        return cls([member.model for member in members], config)
+    def from_checkpoint(cls, path, config: InferenceConfig | None = None) -> N2MInference:
+        """Load a checkpoint written by `n2m.train` (clear errors: see `load_checkpoint`);
+        without `config`, with the settings it was trained with (`for_checkpoint`)."""
+        loaded = load_checkpoint(path)
+        return cls(loaded.model, config or InferenceConfig.for_checkpoint(loaded.extra))
 
     def preprocess(self, cloud_W: PointCloudXYZRGB, X_WB: np.ndarray) -> np.ndarray:
         """The network's input for one draw: (num_points, 6) float32, xyz in B, rgb in [0, 1]
