@@ -19,7 +19,9 @@ from n2m_drake.n2m.model import LoadedCheckpoint, load_checkpoint
 INPUT_KEYS = ("voxel_m", "num_points", "crop_radius_m", "crop_min_height_m")
 
 
-def _signature(loaded: LoadedCheckpoint) -> dict:
+def input_signature(loaded: LoadedCheckpoint) -> dict:
+    """What a checkpoint's input and output look like: the task it places the robot for, the
+    `INPUT_KEYS` of its augmentation, its grouping levels and its mixture's shape."""
     augment = loaded.extra.get("augment", {})
     head = loaded.config.head
     return {
@@ -43,9 +45,9 @@ def load_ensemble(paths: Sequence[str | os.PathLike]) -> list[LoadedCheckpoint]:
     if len(set(resolved)) < len(resolved):
         raise ValueError(f"an N2M ensemble lists a checkpoint twice: {[str(p) for p in paths]}")
     members = [load_checkpoint(p) for p in paths]
-    first = _signature(members[0])
+    first = input_signature(members[0])
     for path, member in zip(paths[1:], members[1:], strict=True):
-        theirs = _signature(member)
+        theirs = input_signature(member)
         differing = [key for key in first if theirs[key] != first[key]]
         if differing:
             key = differing[0]

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from n2m_drake.cpu import native_bf16
+from n2m_drake.n2m.distill import Teacher
 from n2m_drake.n2m.grouping import CloudGroups
 from n2m_drake.n2m.losses import LossConfig, n2m_loss
 from n2m_drake.n2m.model import N2MNet
@@ -122,6 +123,7 @@ def fit(
     train_config: TrainConfig | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     start_step: int = 0,
+    teacher: Teacher | None = None,
 ) -> FitResult:
     """Train `model` in place on `batches` until the schedule ends or the batches run out.
 
@@ -131,7 +133,9 @@ def fit(
     steps that fit, so a time-capped run still warms up, releases the covariance and
     anneals. Otherwise the run is deterministic. `max_time_s` also stops the run as a hard
     limit. `start_step` resumes a run (with its restored `optimizer`). A step whose loss
-    or gradient norm is not finite is skipped (no update) and counted.
+    or gradient norm is not finite is skipped (no update) and counted. With a `teacher`
+    (`n2m.distill`), its mixture for every batch enters the loss's distillation term; its
+    forward passes are timed in each step's `teacher_s`.
     """
     loss_config = loss_config or LossConfig()
     train_config = train_config or TrainConfig()
@@ -156,8 +160,11 @@ def fit(
             dtype=torch.bfloat16,
             enabled=train_config.bf16_autocast,
         ):
+            t_teacher = time.perf_counter()
+            target = None if teacher is None else teacher(batch.points, batch.groups)
+            teacher_s = time.perf_counter() - t_teacher
             params = model(batch.points, batch.groups, fixed_covariance=fixed)
-        loss, terms = n2m_loss(params, batch.poses, loss_config, batch.rollouts)
+        loss, terms = n2m_loss(params, batch.poses, loss_config, batch.rollouts, target)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         max_norm = train_config.grad_clip_norm if train_config.grad_clip_norm else math.inf
@@ -174,6 +181,8 @@ def fit(
             step_s=t_end - t_step,
             progress=progress,
         )
+        if teacher is not None:
+            record["teacher_s"] = teacher_s
         result.history.append(record)
         step += 1
         done = step - start_step

@@ -16,6 +16,9 @@ scene is: C is the mean, over the batch's pairs of samples from the same rollout
 (L⁻¹ ∘ μ, which removes the sample's own frame; x, y in m, θ wrapped, in rad) and w̄ the pair's
 mean weights. A random batch of 32 over 80 rollouts holds ~6 such pairs.
 
+And + α_distill·KL_match(T ‖ S), the distillation term: with a teacher ensemble's averaged
+mixture T for the batch (`n2m.distill`), the matched KL divergence from it to the prediction.
+
 Each term is averaged over the batch and each coefficient is applied as written (the
 official implementation's nesting bug silently zeroed them; tests check that a non-zero
 coefficient changes the loss and zero removes the term). D is unbounded above, so a
@@ -33,6 +36,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from n2m_drake.n2m.distill import matched_kl
 from n2m_drake.n2m.gmm import GMMParams, wrap_angle
 
 _RIDGE = 1e-6
@@ -49,6 +53,8 @@ class LossConfig:
         distance_cap: saturation of each pair's distance term (None: unbounded).
         view_consistency: α_view, penalty on the disagreement of views of one rollout (needs
             the samples' rollout ids).
+        distillation: α_distill, penalty on the matched KL divergence from a teacher's
+            mixture (needs the teacher's mixture for the batch: `n2m.distill`).
     """
 
     weight_entropy: float = 0.01
@@ -56,6 +62,7 @@ class LossConfig:
     mode_entropy: float = 0.01
     distance_cap: float | None = 25.0
     view_consistency: float = 0.0
+    distillation: float = 0.0
 
 
 def weight_entropy(params: GMMParams) -> Tensor:
@@ -133,16 +140,20 @@ def n2m_loss(
     poses: Tensor,
     config: LossConfig = LossConfig(),
     rollouts: Tensor | None = None,
+    teacher: GMMParams | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Total loss (scalar, differentiable) and its detached terms for poses (B, 3).
 
     The dict holds `loss`, `nll`, `weight_entropy`, `inter_mode_distance` and
     `mode_entropy` (batch means before their coefficients; every term is reported, but
     only terms with a non-zero coefficient enter the total), and `view_consistency` when the
-    samples' `rollouts` ids (B,) are given.
+    samples' `rollouts` ids (B,) are given, and `distillation` (`distill.matched_kl`) when the
+    `teacher`'s mixture for the batch is.
     """
     if config.view_consistency != 0.0 and rollouts is None:
         raise ValueError("LossConfig.view_consistency needs the samples' rollout ids")
+    if config.distillation != 0.0 and teacher is None:
+        raise ValueError("LossConfig.distillation needs the teacher's mixture for the batch")
     with torch.autocast(device_type=poses.device.type, enabled=False):
         params = GMMParams(
             params.log_weights.float(), params.means.float(), params.S.float(), params.wrap_copies
@@ -162,5 +173,9 @@ def n2m_loss(
             terms["view_consistency"] = view_consistency(params, poses.float(), rollouts)
             if config.view_consistency != 0.0:
                 total = total + config.view_consistency * terms["view_consistency"]
+        if teacher is not None:
+            terms["distillation"] = matched_kl(params, teacher).mean()
+            if config.distillation != 0.0:
+                total = total + config.distillation * terms["distillation"]
     terms["loss"] = total
     return total, {name: value.detach() for name, value in terms.items()}

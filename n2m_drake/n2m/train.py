@@ -4,6 +4,7 @@
         --output_dir outputs/n2m_train [--epochs N | --steps S] [--max_minutes M] \\
         [--encoder point_bert] \\
         [--pretrained outputs/n2m_pretrain/<run>/encoder.pt] \\
+        [--teacher A.pt B.pt ...]                 # distil an ensemble (n2m.distill)
         [--copy_to artifacts/checkpoints/pick.pt]
     python -m n2m_drake.n2m.train --resume outputs/n2m_train/<date>/<time>_pick_point_bert_s0
     python -m n2m_drake.n2m.train --task pick --data <dir> --debug      # seconds
@@ -58,6 +59,7 @@ from n2m_drake.n2m.batches import collate, owned, to_batch, validate, validation
 from n2m_drake.n2m.data.dataset import N2MDataset
 from n2m_drake.n2m.data.loader import EpochSampler, make_dataloader, one_thread_beside_workers
 from n2m_drake.n2m.data.rollouts import read_manifest
+from n2m_drake.n2m.distill import Teacher, load_teacher
 from n2m_drake.n2m.fitting import fit, make_optimizer
 from n2m_drake.n2m.model import (
     N2MNet,
@@ -111,6 +113,19 @@ def _check_task(config: RunConfig) -> None:
         )
 
 
+def _teacher(config: RunConfig, student: N2MNet) -> Teacher | None:
+    """The ensemble `config.teachers` names, checked against the student (None: no
+    distillation); a teacher that does not fit is the user's error."""
+    if not config.teachers:
+        return None
+    try:
+        return load_teacher(
+            config.teachers, config.task, dataclasses.asdict(config.augment), student
+        )
+    except ValueError as e:
+        raise UserError(str(e)) from e
+
+
 def load_pretrained_encoder(model: N2MNet, path: str) -> None:
     """Copy encoder weights saved by `n2m.pretrain` into `model` (configs must match, except
     the number of FPS centres, which no weight depends on: a token's weights are shared)."""
@@ -152,6 +167,7 @@ def _train(config, run_dir, progress, resume, stop_after_epochs, cache_dir) -> d
     torch.manual_seed(config.seed)
     train_ds, val_ds = _datasets(config, cache_dir)
     model = build_model(config.model, seed=config.seed)
+    teacher = _teacher(config, model)
     levels = model.grouping_levels()
     collate_fn = functools.partial(collate, levels=levels)
     items_per_epoch = len(train_ds)
@@ -239,7 +255,9 @@ def _train(config, run_dir, progress, resume, stop_after_epochs, cache_dir) -> d
         if progress:
             batches = tqdm(batches, total=steps_per_epoch, desc=f"epoch {epoch}", leave=False)
         optim = dataclasses.replace(config.optim, max_steps=planned_epochs * steps_per_epoch)
-        result = fit(model, batches, config.loss, optim, optimizer, start_step=step)
+        result = fit(
+            model, batches, config.loss, optim, optimizer, start_step=step, teacher=teacher
+        )
         step += result.steps
         val = validate(model, val_batches, config.optim.bf16_autocast)
         epoch_s = time.perf_counter() - t0
@@ -251,6 +269,8 @@ def _train(config, run_dir, progress, resume, stop_after_epochs, cache_dir) -> d
             "train_loss": means["loss"],
             "train_nll": means["nll"],
             "train_view_consistency": means.get("view_consistency"),
+            "train_distillation": means.get("distillation"),
+            "teacher_s": means.get("teacher_s"),
             "lr": result.history[-1]["lr"],
             "skipped_steps": result.skipped_steps,
             "epoch_s": epoch_s,
@@ -353,6 +373,7 @@ def main(argv: list[str] | None = None) -> Path:
         if args.pretrained:
             load_pretrained(args.pretrained)
         config = config_from_args(args)
+        _teacher(config, build_model(config.model))  # a teacher that does not fit, before work
         label = config.model.encoder.name + ("_debug" if args.debug else "")
         run_dir = make_run_dir(args.output_dir, config.task, label, config.seed)
         write_json(run_dir / CONFIG, config.to_dict() | {MACHINE_KEY: cpu_info()})

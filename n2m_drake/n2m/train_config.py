@@ -99,16 +99,23 @@ class RunConfig:
     views_per_rollout: int = 1
     pretrained: str | None = None
     init_from_labels: bool = True
+    teachers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"RunConfig.steps must be >= 1 or None, got {self.steps}")
+        if bool(self.teachers) != (self.loss.distillation != 0.0):
+            raise ValueError(
+                "RunConfig: teachers and a non-zero loss.distillation go together (got "
+                f"{len(self.teachers)} teachers, distillation {self.loss.distillation})"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         out["model"] = self.model.to_dict()
         for name in ("loss", "optim", "augment"):
             out[name] = dataclasses.asdict(getattr(self, name))
+        out["teachers"] = list(self.teachers)
         return out
 
     @classmethod
@@ -124,6 +131,7 @@ class RunConfig:
                 "loss": LossConfig(**data["loss"]),
                 "optim": TrainConfig(**data["optim"]),
                 "augment": AugmentConfig(**augment),
+                "teachers": tuple(data.get("teachers", ())),
             }
         )
 
@@ -221,6 +229,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="α_view: penalty on the disagreement of two views of one rollout (losses)",
     )  # fmt: skip
     parser.add_argument(
+        "--teacher", nargs="+", default=(), metavar="CHECKPOINT",
+        help="distil the ensemble of these checkpoints (n2m.distill): its averaged mixture on "
+        "every batch enters the loss, weighed by --distillation",
+    )  # fmt: skip
+    parser.add_argument(
+        "--distillation", type=positive_float, default=None,
+        help="α_distill: weight of the matched KL divergence from the teacher's mixture "
+        "(default 1 with --teacher)",
+    )  # fmt: skip
+    parser.add_argument(
         "--views_per_rollout", type=positive_int, default=1,
         help="training batches hold views of one rollout this many at a time (2: every batch "
         "gives the view-consistency term batch/2 pairs; the batch size must be a multiple)",
@@ -241,6 +259,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.resume is None and (args.task is None or args.data is None):
         parser.error("--task and --data are required (unless --resume)")
+    if args.distillation is not None and not args.teacher:
+        parser.error("--distillation needs --teacher")
     batch_size = DEBUG["batch_size"] if args.debug else args.batch_size
     if batch_size % args.views_per_rollout:
         parser.error(
@@ -275,7 +295,10 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         task=args.task,
         data=str(args.data),
         model=ModelConfig(encoder=_encoder_from_args(args), head=GMMHeadConfig(k)),
-        loss=LossConfig(view_consistency=args.view_consistency),
+        loss=LossConfig(
+            view_consistency=args.view_consistency,
+            distillation=(args.distillation or 1.0) if args.teacher else 0.0,
+        ),
         optim=TrainConfig(lr=args.lr, warmup_steps=2 if args.debug else 50),
         augment=AugmentConfig(
             num_viewpoints=debug.get("num_viewpoints", args.num_viewpoints),
@@ -300,4 +323,5 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         max_val_items=args.max_val_items if args.max_val_items and args.max_val_items > 0 else None,
         views_per_rollout=args.views_per_rollout,
         pretrained=args.pretrained,
+        teachers=tuple(str(p) for p in args.teacher),
     )
