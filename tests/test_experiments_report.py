@@ -423,7 +423,9 @@ def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp
         "a_alone": ("artifacts/checkpoints/pick.pt", [], 1, 0.048),
         "b_three": ("artifacts/checkpoints/pick.pt", ["x/view50.pt", "x/de250.pt"], 1, 0.034),
         "c_draws": ("artifacts/checkpoints/pick.pt", [], 8, 0.042),
+        "a_student": ("x/student.pt", [], 1, 0.030),
     }
+    _write(tmp_path / "x" / "student.config.json", {"teachers": ["x/view50.pt", "x/de250.pt"]})
     for name, (checkpoint, ensemble, draws, shift) in runs.items():
         _write(folder / f"{name}.eval.json",
                {"summary": {**summary, "checkpoint": checkpoint, "ensemble": ensemble,
@@ -437,10 +439,11 @@ def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp
     # 1, 3 and 8 forward passes per prediction; the other scenes' evaluation is not a row.
     assert [row.split(" | ")[:4] for row in rows] == [
         ["| a_alone", "pick", "1", "1"],
+        ["| a_student", "student (distilled from view50, de250)", "1", "1"],
         ["| b_three", "pick, view50, de250", "1", "3"],
         ["| c_draws", "pick", "8", "8"],
     ]
-    assert "| 0.034 m, 150 pairs | 0.030 m | -2.40 | 10 ms |" in rows[1]
+    assert "| 0.034 m, 150 pairs | 0.030 m | -2.40 | 10 ms |" in rows[2]
     assert "same 3 scenes" in " ".join(lines) and "AMD EPYC" in " ".join(lines)
     assert "- data: `collect --seed 7`" in lines
     assert lines[-1] == "Left out (other scenes): d_elsewhere."

@@ -74,13 +74,24 @@ def capture_shift_table(root: Path) -> list[str]:
     ]
 
 
+def _member(root: Path, checkpoint: str) -> str:
+    """A checkpoint's name, with the teachers it was distilled from, if any."""
+    config = load_json((root / Path(checkpoint)).with_suffix(".config.json")) or {}
+    teachers = config.get("teachers") or []
+    if not teachers:
+        return Path(checkpoint).stem
+    return f"{Path(checkpoint).stem} (distilled from {', '.join(Path(t).stem for t in teachers)})"
+
+
 def ensemble_table(root: Path) -> list[str]:
     """Test-time averaging on one set of scenes: every evaluation under
     ``artifacts/checkpoints/ensembles/`` (`n2m.evaluate` with ``--ensemble`` and/or
     ``--num_draws``), one row each, ordered by the forward passes a prediction costs
-    (checkpoints × draws × frames). All rows are judged on the same scenes and navigation
-    poses (those most of the evaluations share: data, rollouts, views per rollout, seed); an
-    evaluation of others is left out and named."""
+    (checkpoints × draws × frames). A checkpoint distilled from an ensemble (`n2m.train
+    --teacher`: the ``teachers`` of its ``<checkpoint>.config.json``, from the repo root)
+    names its teachers. All rows are judged on the same scenes and navigation poses (those
+    most of the evaluations share: data, rollouts, views per rollout, seed); an evaluation of
+    others is left out and named."""
     paths = sorted((root / "artifacts" / "checkpoints" / "ensembles").glob("*.eval.json"))
     evaluations = [(path, load_json(path)["summary"]) for path in paths]
     if not evaluations:
@@ -101,7 +112,7 @@ def ensemble_table(root: Path) -> list[str]:
         draws = e.get("num_draws", 1)
         passes = len(members) * draws * e.get("num_frames", 1)
         row = (
-            f"| {name} | {', '.join(Path(m).stem for m in members)} | {draws} | "
+            f"| {name} | {', '.join(_member(root, m) for m in members)} | {draws} | "
             f"{passes} | {_capture_median(e)} | "
             f"{fmt(e.get('rendered_capture_shift_prediction_m_median'), 3, ' m')} | "
             f"{e['nll_mean']:.2f} | {e['inference_ms_median']:.0f} ms |"
@@ -112,6 +123,7 @@ def ensemble_table(root: Path) -> list[str]:
     lines = [
         "N2M alone and averaged at test time over checkpoints (`--ensemble`: every checkpoint",
         "on the same point draws, all mixtures averaged) and over point draws (`--num_draws`),",
+        "or distilled from such an ensemble into one network (`n2m.train --teacher`),",
         f"judged on the same {len(first['held_out_rollouts'])} scenes none of the checkpoints "
         "trained on, real",
         "captures (target ≤ 0.03 m). The re-rendered column is the same check on the views",
