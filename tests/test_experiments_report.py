@@ -426,6 +426,7 @@ def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp
         "a_student": ("x/student.pt", [], 1, 0.030),
     }
     _write(tmp_path / "x" / "student.config.json", {"teachers": ["x/view50.pt", "x/de250.pt"]})
+    _write(tmp_path / "x" / "student.metrics.json", {"command": "train --teacher a b"})
     for name, (checkpoint, ensemble, draws, shift) in runs.items():
         _write(folder / f"{name}.eval.json",
                {"summary": {**summary, "checkpoint": checkpoint, "ensemble": ensemble,
@@ -434,16 +435,27 @@ def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp
     _write(folder / "d_elsewhere.eval.json",
            {"summary": {**summary, "held_out_rollouts": [5], "checkpoint": "p.pt",
                         "capture_shift_prediction_m_median": 0.01}})  # fmt: skip
+    # Views and seed, where recorded: the summaries without them share the others'.
+    recorded = {
+        "views": 4,
+        "seed": 0,
+        "checkpoint": "p.pt",
+        "capture_shift_prediction_m_median": 0.01,
+    }
+    _write(folder / "e_views4.eval.json", {"summary": {**summary, **recorded}})
+    _write(folder / "f_views2.eval.json", {"summary": {**summary, **recorded, "views": 2}})
     lines = report.ensemble_table(tmp_path)
     rows = [line for line in lines if line.startswith("| ")][1:]
     # 1, 3 and 8 forward passes per prediction; the other scenes' evaluation is not a row.
     assert [row.split(" | ")[:4] for row in rows] == [
         ["| a_alone", "pick", "1", "1"],
         ["| a_student", "student (distilled from view50, de250)", "1", "1"],
+        ["| e_views4", "p", "1", "1"],
         ["| b_three", "pick, view50, de250", "1", "3"],
         ["| c_draws", "pick", "8", "8"],
     ]
-    assert "| 0.034 m, 150 pairs | 0.030 m | -2.40 | 10 ms |" in rows[2]
+    assert "| 0.034 m, 150 pairs | 0.030 m | -2.40 | 10 ms |" in rows[3]
     assert "same 3 scenes" in " ".join(lines) and "AMD EPYC" in " ".join(lines)
     assert "- data: `collect --seed 7`" in lines
-    assert lines[-1] == "Left out (other scenes): d_elsewhere."
+    assert "- student trained by: `train --teacher a b`" in lines
+    assert lines[-1] == "Left out (other scenes): d_elsewhere, f_views2."

@@ -90,22 +90,30 @@ def ensemble_table(root: Path) -> list[str]:
     (checkpoints × draws × frames). A checkpoint distilled from an ensemble (`n2m.train
     --teacher`: the ``teachers`` of its ``<checkpoint>.config.json``, from the repo root)
     names its teachers. All rows are judged on the same scenes and navigation poses (those
-    most of the evaluations share: data, rollouts, views per rollout, seed); an evaluation of
-    others is left out and named."""
+    most of the evaluations share: data and rollouts, then views per rollout and seed where the
+    summary records them); an evaluation of others is left out and named."""
     paths = sorted((root / "artifacts" / "checkpoints" / "ensembles").glob("*.eval.json"))
     evaluations = [(path, load_json(path)["summary"]) for path in paths]
     if not evaluations:
         return ["_No ensemble evaluations yet._"]
 
     def where(e: dict) -> str:
-        return json.dumps([e["data"], e["held_out_rollouts"], e.get("views"), e.get("seed")])
+        return json.dumps([e["data"], e["held_out_rollouts"]])
 
     scenes = Counter(where(e) for _, e in evaluations).most_common(1)[0][0]
     first = next(e for _, e in evaluations if where(e) == scenes)
+    # The navigation poses: views per rollout and seed, where recorded (summaries written
+    # before they were have neither, and are taken to share those of the others).
+    poses = Counter(
+        (e.get("views"), e.get("seed")) for _, e in evaluations if where(e) == scenes
+        if "views" in e and "seed" in e
+    )  # fmt: skip
+    common = poses.most_common(1)[0][0] if poses else None
     runs, other = [], []
     for path, e in evaluations:
         name = path.name.removesuffix(".eval.json")
-        if where(e) != scenes:
+        recorded = (e.get("views"), e.get("seed")) if "views" in e and "seed" in e else None
+        if where(e) != scenes or None not in (common, recorded) and recorded != common:
             other.append(name)
             continue
         members = [e["checkpoint"], *e.get("ensemble", [])]
@@ -119,6 +127,12 @@ def ensemble_table(root: Path) -> list[str]:
         )
         runs.append((passes, len(members), name, row, e))
     runs.sort(key=lambda run: run[:3])
+    trained = {}  # a distilled checkpoint's training command (its teachers are in the rows)
+    for run in runs:
+        for member in [run[4]["checkpoint"], *run[4].get("ensemble", [])]:
+            metrics = load_json((root / Path(member)).with_suffix(".metrics.json")) or {}
+            if "--teacher" in metrics.get("command", ""):
+                trained.setdefault(member, metrics["command"])
     cpus = sorted({run[4].get("cpu", {}).get("cpu_model", "unknown CPU") for run in runs})
     lines = [
         "N2M alone and averaged at test time over checkpoints (`--ensemble`: every checkpoint",
@@ -137,6 +151,7 @@ def ensemble_table(root: Path) -> list[str]:
         "",
         *[f"- data: `{command}`" for command in first.get("data_commands", [])],
         *[f"- {run[2]}: `{run[4].get('command', '')}`" for run in runs],
+        *[f"- {Path(c).stem} trained by: `{command}`" for c, command in trained.items()],
     ]
     if other:
         lines += ["", f"Left out (other scenes): {', '.join(other)}."]
