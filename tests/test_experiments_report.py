@@ -436,6 +436,9 @@ def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp
            {"summary": {**summary, "held_out_rollouts": [5], "checkpoint": "p.pt",
                         "capture_shift_prediction_m_median": 0.01}})  # fmt: skip
     # Views and seed, where recorded: the summaries without them share the others'.
+    hashed = {"draw_order": "world_hash", "checkpoint": "p.pt", "command": "evaluate h",
+              "capture_shift_prediction_m_median": 0.02}  # fmt: skip
+    _write(folder / "g_hashed.eval.json", {"summary": {**summary, **hashed}})
     recorded = {
         "views": 4,
         "seed": 0,
@@ -451,10 +454,12 @@ def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp
         ["| a_alone", "pick", "1", "1"],
         ["| a_student", "student (distilled from view50, de250)", "1", "1"],
         ["| e_views4", "p", "1", "1"],
+        ["| g_hashed", "p", "1 (world hash)", "1"],
         ["| b_three", "pick, view50, de250", "1", "3"],
         ["| c_draws", "pick", "8", "8"],
     ]
-    assert "| 0.034 m, 150 pairs | 0.030 m | -2.40 | 10 ms |" in rows[3]
+    three = next(row for row in rows if row.startswith("| b_three"))
+    assert "| 0.034 m, 150 pairs | 0.030 m | -2.40 | 10 ms |" in three
     assert "same 3 scenes" in " ".join(lines) and "AMD EPYC" in " ".join(lines)
     assert "- data: `collect --seed 7`" in lines
     assert "- student trained by: `train --teacher a b`" in lines

@@ -120,7 +120,8 @@ def ensemble_table(root: Path) -> list[str]:
         draws = e.get("num_draws", 1)
         passes = len(members) * draws * e.get("num_frames", 1)
         row = (
-            f"| {name} | {', '.join(_member(root, m) for m in members)} | {draws} | "
+            f"| {name} | {', '.join(_member(root, m) for m in members)} | {draws}"
+            f"{' (world hash)' if e.get('draw_order') == 'world_hash' else ''} | "
             f"{passes} | {_capture_median(e)} | "
             f"{fmt(e.get('rendered_capture_shift_prediction_m_median'), 3, ' m')} | "
             f"{e['nll_mean']:.2f} | {e['inference_ms_median']:.0f} ms |"
@@ -137,7 +138,9 @@ def ensemble_table(root: Path) -> list[str]:
     lines = [
         "N2M alone and averaged at test time over checkpoints (`--ensemble`: every checkpoint",
         "on the same point draws, all mixtures averaged) and over point draws (`--num_draws`),",
-        "or distilled from such an ensemble into one network (`n2m.train --teacher`),",
+        "or distilled from such an ensemble into one network (`n2m.train --teacher`), with",
+        "the voxels drawn at random or by a hash of their world voxel (`--draw_order",
+        "world_hash`: two captures of a scene draw the same voxels where they overlap),",
         f"judged on the same {len(first['held_out_rollouts'])} scenes none of the checkpoints "
         "trained on, real",
         "captures (target ≤ 0.03 m). The re-rendered column is the same check on the views",

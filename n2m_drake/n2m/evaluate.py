@@ -71,7 +71,7 @@ from n2m_drake.n2m.data.augment import AugmentConfig
 from n2m_drake.n2m.data.render import RenderParams, SceneRenderer
 from n2m_drake.n2m.data.rollouts import load_rollout, read_manifest
 from n2m_drake.n2m.ensemble import load_ensemble
-from n2m_drake.n2m.inference import InferenceConfig, N2MInference
+from n2m_drake.n2m.inference import DRAW_ORDERS, InferenceConfig, N2MInference
 from n2m_drake.n2m.pose_metrics import (
     gap,
     in_task_frame,
@@ -127,6 +127,7 @@ def evaluate(
     frame_radius_m: float = InferenceConfig.frame_radius_m,
     frame_yaw_deg: float = InferenceConfig.frame_yaw_deg,
     ensemble: Sequence[Path] = (),
+    draw_order: str = InferenceConfig.draw_order,
 ) -> dict:
     """Held-out metrics from real head-camera captures at navigation poses, with the
     re-rendered input at the same poses beside them (see the module docstring). `ensemble`:
@@ -152,6 +153,7 @@ def evaluate(
             num_frames=num_frames,
             frame_radius_m=frame_radius_m,
             frame_yaw_deg=frame_yaw_deg,
+            draw_order=draw_order,
         ),
     )
     manifest = read_manifest(data)
@@ -269,6 +271,7 @@ def evaluate(
         "views": views,
         "seed": seed,
         "num_draws": num_draws,
+        "draw_order": draw_order,
         "ensemble": [str(path) for path in ensemble],
         "num_frames": num_frames,
         "frame_radius_m": frame_radius_m,
@@ -330,6 +333,10 @@ def main(argv=None) -> int:
         "--ensemble", type=Path, nargs="+", default=[],
         help="more checkpoints run beside --checkpoint on the same draws, all mixtures averaged",
     )  # fmt: skip
+    parser.add_argument(
+        "--draw_order", choices=DRAW_ORDERS, default=InferenceConfig.draw_order,
+        help="how the voxels fed to the network are drawn (InferenceConfig.draw_order)",
+    )  # fmt: skip
     parser.add_argument("--output", type=Path, required=True, help="JSON to write")
     args = parser.parse_args(argv)
     check_output_file(args.output)
@@ -344,6 +351,7 @@ def main(argv=None) -> int:
         args.frame_radius_m,
         args.frame_yaw_deg,
         args.ensemble,
+        args.draw_order,
     )
     result["summary"]["command"] = "python -m n2m_drake.n2m.evaluate " + " ".join(
         sys.argv[1:] if argv is None else argv

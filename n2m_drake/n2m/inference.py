@@ -58,6 +58,7 @@ from n2m_drake.perception.occupancy import Footprint, FootprintChecker, Occupanc
 # `experiments.reposition`'s N2M column, are then run again). 2: the head's output layer in
 # fp32 under bf16 autocast; 3: a round of widened draws when no candidate is free.
 INFERENCE_VERSION = 3
+DRAW_ORDERS = ("random", "world_hash")
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,14 @@ class InferenceConfig:
             shifted camera sees, and the default is 1.
         crop_radius_m, crop_min_height_m: the workspace crop (`AugmentConfig`'s, which
             `for_checkpoint` copies): points farther from the base or lower are dropped first.
+        draw_order: how the `num_points` voxels are drawn. "random": a seeded random draw
+            (without replacement, or every voxel and random repeats when there are fewer), as
+            training draws. "world_hash": the voxels ranked by a seeded hash of their
+            world-anchored voxel key (`voxel_keys`), the first `num_points` taken (every voxel
+            and the first in rank repeated, when fewer), and isolated points refilled in the
+            same rank: for one capture a uniform random draw like "random", but two captures
+            of one scene draw the same voxels where they see the same surface, so the draw no
+            longer differs between them (needs `voxel_m`).
         num_threads: torch threads for the grouping and the network during a prediction
             (restored afterwards; None: the process's setting). One by default: on this
             2-core kind of machine a second thread saved ≤ 1.5 ms of the batch-1 forward when
@@ -128,6 +137,7 @@ class InferenceConfig:
     crop_radius_m: float | None = None
     crop_min_height_m: float | None = None
     num_threads: int | None = 1
+    draw_order: str = "random"
 
     def __post_init__(self) -> None:
         if self.num_frames < 1:
@@ -135,6 +145,14 @@ class InferenceConfig:
         if self.num_threads is not None and self.num_threads < 1:
             raise ValueError(
                 f"InferenceConfig.num_threads must be >= 1 or None, got {self.num_threads}"
+            )
+        if self.draw_order not in DRAW_ORDERS:
+            raise ValueError(
+                f"InferenceConfig.draw_order must be one of {DRAW_ORDERS}, got {self.draw_order!r}"
+            )
+        if self.draw_order == "world_hash" and not self.voxel_m:
+            raise ValueError(
+                "InferenceConfig.draw_order 'world_hash' needs a voxel filter (voxel_m)"
             )
 
     @classmethod
@@ -185,6 +203,21 @@ class InferenceResult:
         poses_B = se2_compose(se2_inverse(np.asarray(X_WB, dtype=np.float64)), poses_W)
         batch = torch.as_tensor(poses_B, dtype=torch.float32)[None]
         return -self.mixture.log_prob(batch)[0].numpy().astype(np.float64)
+
+
+def _mix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finalizer of uint64 values: a bijective, well-mixed hash."""
+    z = x.astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+def _hash_rank(keys: np.ndarray, salt: int, n: int) -> np.ndarray:
+    """n indices into the voxels with world keys `keys`, by increasing seeded hash of the key:
+    the first n (fewer voxels: all of them, then the first again, in rank)."""
+    rank = np.argsort(_mix64(keys.astype(np.uint64) ^ _mix64(np.array([salt]))), kind="stable")
+    return rank[:n] if len(rank) >= n else np.resize(rank, n)
 
 
 def _draw(rng: np.random.Generator, k: int, n: int) -> np.ndarray:
@@ -284,19 +317,27 @@ class N2MInference:
         X_BW = se2_inverse(X_WB)
         points = np.empty((num_draws, c.num_points, 6), dtype=np.float32)
         for k in range(num_draws):
-            drawn = self._draw_points(cloud_W, voxels, rng)
+            drawn = self._draw_points(cloud_W, voxels, rng, salt=c.seed * 1_000_003 + k)
             points[k, :, :3] = se2_apply(X_BW, drawn.xyz)
             points[k, :, 3:] = drawn.rgb.astype(np.float32) / 255.0
         return points
 
     def _draw_points(
-        self, cloud_W: PointCloudXYZRGB, voxels: VoxelGrid | None, rng: np.random.Generator
+        self,
+        cloud_W: PointCloudXYZRGB,
+        voxels: VoxelGrid | None,
+        rng: np.random.Generator,
+        salt: int = 0,
     ) -> PointCloudXYZRGB:
         """One draw of `num_points` voxel means (or points, without a voxel filter), with the
-        isolated ones replaced (see `draws`)."""
+        isolated ones replaced (see `draws`; `salt` seeds a "world_hash" draw)."""
         c = self.config
+        hashed = c.draw_order == "world_hash"
         if voxels is not None:
-            pick = _draw(rng, voxels.num_voxels, c.num_points)
+            if hashed:
+                pick = _hash_rank(voxels.keys, salt, c.num_points)
+            else:
+                pick = _draw(rng, voxels.num_voxels, c.num_points)
             drawn, distinct = voxels.means(pick), voxels.num_voxels
         else:
             pick = _draw(rng, len(cloud_W), c.num_points)
@@ -312,7 +353,10 @@ class N2MInference:
                 inlier = by_point[pick]
             if inlier.any() and not inlier.all():
                 rows = np.flatnonzero(inlier)
-                refill = rows[_draw(rng, len(rows), c.num_points - len(rows))]
+                if hashed:  # the first inliers in rank (the draw is in rank order)
+                    refill = np.resize(rows, c.num_points - len(rows))
+                else:
+                    refill = rows[_draw(rng, len(rows), c.num_points - len(rows))]
                 drawn = drawn.select(np.concatenate([rows, refill]))
         return drawn
 

@@ -84,6 +84,7 @@ class VoxelGrid:
         np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
         self.starts = np.flatnonzero(first)
         self.counts = np.diff(np.append(self.starts, len(keys)))
+        self.keys = sorted_keys[self.starts]  # each voxel's `voxel_keys` key (world-anchored)
         self._first = first
         self._every_mean: PointCloudXYZRGB | None = None
 

@@ -52,6 +52,10 @@ class N2M:
             on the same draws, all mixtures averaged: a steadier prediction (the capture
             shift) for one more forward pass each (the README's capture-shift table, rows
             "ensemble"). Empty: `checkpoint` alone.
+        draw_order: how the voxels fed to the network are drawn: "random" (as training
+            draws) or "world_hash" (ranked by a hash of their world voxel, so two captures of
+            one scene draw the same voxels where they overlap:
+            `n2m.inference.InferenceConfig.draw_order`).
     """
 
     checkpoint: str = ""
@@ -59,6 +63,7 @@ class N2M:
     seed: int = 0
     num_draws: int = 1
     ensemble: list[str] = field(default_factory=list)
+    draw_order: str = "random"
 
 
 @dataclass

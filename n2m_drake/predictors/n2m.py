@@ -44,6 +44,7 @@ class N2MPredictor:
             num_samples=config.num_samples,
             seed=config.seed,
             num_draws=config.num_draws,
+            draw_order=config.draw_order,
         )
         self.checkpoint = path
         self.inference = N2MInference([member.model for member in members], inference)

@@ -7,7 +7,7 @@ import pytest
 import torch
 from pydrake.systems.framework import DiagramBuilder
 
-from n2m_drake.n2m.data.augment import AugmentConfig, se2_compose
+from n2m_drake.n2m.data.augment import AugmentConfig, se2_apply, se2_compose
 from n2m_drake.n2m.encoders import PointNetConfig
 from n2m_drake.n2m.frames import frames_B, in_frames
 from n2m_drake.n2m.gmm import GMMHeadConfig, GMMParams
@@ -153,6 +153,13 @@ def test_predictor_matches_inference_and_checks_the_task(tmp_path, scene):
     expected = N2MInference(model, InferenceConfig(num_points=2048)).predict(cloud, X_WB)
     np.testing.assert_allclose(prediction.X_WB, expected.X_WB, atol=1e-9)
     assert prediction.collision_free and prediction.candidates_tried == expected.candidates_tried
+    # The draw order is one field of the option.
+    hashed = make_predictor(N2M(checkpoint=str(tmp_path / "n2m.pt"), draw_order="world_hash"))
+    config = InferenceConfig(num_points=2048, draw_order="world_hash")
+    np.testing.assert_array_equal(
+        hashed.inference.preprocess(cloud, X_WB),
+        N2MInference(model, config).preprocess(cloud, X_WB),
+    )
     with pytest.raises(ValueError, match="trained for task 'synthetic', not 'pick'"):
         make_predictor(N2M(checkpoint=str(tmp_path / "n2m.pt")), task="pick")
     with pytest.raises(FileNotFoundError):
@@ -394,3 +401,51 @@ def test_load_ensemble_refuses_members_that_do_not_fit(tmp_path):
     )
     with pytest.raises(ValueError, match="in num_components"):
         load_ensemble([tmp_path / "a.pt", tmp_path / "k2.pt"])
+
+
+def test_a_world_hash_draw_takes_the_same_voxels_from_two_captures_of_one_scene():
+    rng = np.random.default_rng(0)
+    shared = rng.uniform([1.0, -0.5, 0.1], [1.6, 0.5, 0.6], (20000, 3))
+    left = np.concatenate([shared, rng.uniform([1.0, 0.5, 0.1], [1.6, 0.9, 0.6], (8000, 3))])
+    right = np.concatenate([shared, rng.uniform([1.0, -0.9, 0.1], [1.6, -0.5, 0.6], (8000, 3))])
+    clouds = [PointCloudXYZRGB(x, np.full((len(x), 3), 100, np.uint8)) for x in (left, right)]
+    poses = [np.array([0.0, 0.15, 0.1]), np.array([0.0, -0.15, -0.1])]
+    model = model_aiming_at([0.0, 0.0, 0.0])
+
+    def overlap(config):
+        inference = N2MInference(model, config)
+        a, b = (inference.preprocess(cl, X) for cl, X in zip(clouds, poses, strict=True))
+        # A voxel's mean lies in the voxel: the world voxels each draw took.
+        wa, wb = (
+            {tuple(v) for v in np.floor(se2_apply(X, p[:, :3].astype(float)) / 0.02).astype(int)}
+            for p, X in zip((a, b), poses, strict=True)
+        )
+        return len(wa & wb) / len(wa)
+
+    random = overlap(InferenceConfig(num_points=4096))
+    hashed = overlap(InferenceConfig(num_points=4096, draw_order="world_hash"))
+    # Each cloud: ~20k voxels, ~3/4 of them shared; 4096 drawn. Two random draws share ~14 %
+    # of their voxels, hashed draws every shared voxel both rank first (~71 %).
+    assert random < 0.3 and hashed > 0.6, (random, hashed)
+    # For one capture it is a draw like any other: seeded, and another seed draws others.
+    one = N2MInference(model, InferenceConfig(num_points=4096, draw_order="world_hash"))
+    np.testing.assert_array_equal(
+        one.preprocess(clouds[0], poses[0]), one.preprocess(clouds[0], poses[0])
+    )
+    other = N2MInference(model, InferenceConfig(num_points=4096, draw_order="world_hash", seed=1))
+    assert not np.array_equal(
+        one.preprocess(clouds[0], poses[0]), other.preprocess(clouds[0], poses[0])
+    )
+    draws = N2MInference(
+        model, InferenceConfig(num_points=4096, draw_order="world_hash", num_draws=2)
+    )
+    first, second = draws.draws(clouds[0], poses[0])
+    np.testing.assert_array_equal(first, one.preprocess(clouds[0], poses[0]))
+    assert not np.array_equal(first, second)
+    # Fewer voxels than points: every voxel once, then repeats.
+    few = N2MInference(model, InferenceConfig(num_points=16384, draw_order="world_hash"))
+    assert len(few.preprocess(clouds[0], poses[0])) == 16384
+    with pytest.raises(ValueError, match="draw_order must be one of"):
+        InferenceConfig(draw_order="sorted")
+    with pytest.raises(ValueError, match="needs a voxel filter"):
+        InferenceConfig(draw_order="world_hash", voxel_m=0.0)
