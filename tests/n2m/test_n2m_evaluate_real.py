@@ -253,9 +253,12 @@ def test_cli_passes_the_frame_averaging_settings(tmp_path, monkeypatch):
     output = tmp_path / "eval.json"
     argv = ["--checkpoint", "c.pt", "--data", "d", "--num_frames", "5", "--frame_radius_m", "0.2"]
     assert evaluate_module.main([*argv, "--frame_yaw_deg", "10", "--output", str(output)]) == 0
-    # rollouts, views, seed, num_draws, num_frames, frame_radius_m, frame_yaw_deg, ensemble
-    assert seen["args"] == ("val", 10, 0, 1, 5, 0.2, 10.0, [])
+    # rollouts, views, seed, num_draws, num_frames, frame_radius_m, frame_yaw_deg, ensemble,
+    # draw_order
+    assert seen["args"] == ("val", 10, 0, 1, 5, 0.2, 10.0, [], "random")
     assert "--num_frames 5" in output.read_text()
+    hashed = [*argv, "--draw_order", "world_hash", "--output", str(tmp_path / "h.json")]
+    assert evaluate_module.main(hashed) == 0 and seen["args"][-1] == "world_hash"
 
 
 def test_unseen_rollouts_are_those_the_run_neither_trained_nor_validated_on(
