@@ -24,11 +24,11 @@ another forward pass per draw.
 Measured (session 22, AMD EPYC, pick): the three checkpoints above as the teacher, the
 student trained on `pick_de250`'s collection with `pick_de250`'s recipe. The teacher's
 forward passes took ~0.2 s of each ~0.4 s step (a run twice as long). On the 24 unseen
-`pick_s7` scenes the student's capture shift was 0.036 m at α = 1 and 0.0315 m at α = 5, the
-same recipe without a teacher 0.040 m, the teacher itself 0.034 m
-(`artifacts/checkpoints/ensembles/`, candidates `pick_distill_a1`, `pick_distill_a5`): at
-α = 5 the student is steadier than its teacher at one draw, as if it had learnt the
-teacher's average over draws.
+`pick_s7` scenes the student's capture shift was 0.036 m at α = 1, 0.0315 m at α = 5 and
+0.031 m at α = 20, the same recipe without a teacher 0.040 m, the teacher itself 0.034 m at
+one draw and 0.029 m at eight (`artifacts/checkpoints/ensembles/`, candidates
+`pick_distill_a*`): the student is steadier than its teacher at one draw, as if it had
+learnt the teacher's average over draws, and α beyond ~5 adds little.
 """
 
 from __future__ import annotations
