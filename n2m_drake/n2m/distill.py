@@ -41,7 +41,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from n2m_drake.n2m.ensemble import INPUT_KEYS, input_signature, load_ensemble
+from n2m_drake.n2m.ensemble import input_signature, load_ensemble, signature
 from n2m_drake.n2m.gmm import POSE_DIM, GMMParams, wrap_angle
 from n2m_drake.n2m.grouping import CloudGroups
 from n2m_drake.n2m.model import N2MNet
@@ -120,13 +120,12 @@ class Teacher:
     """The ensemble a student is distilled from: its members' averaged mixture for a batch
     (`ensemble_mixture`), computed without gradient under the caller's autocast."""
 
-    def __init__(self, members: Sequence[N2MNet], paths: Sequence[str] = ()) -> None:
+    def __init__(self, members: Sequence[N2MNet]) -> None:
         if not members:
             raise ValueError("a Teacher needs at least one member")
         self.members = [m.eval() for m in members]
         for member in self.members:
             member.requires_grad_(False)
-        self.paths = tuple(str(p) for p in paths)
 
     def __call__(self, points: Tensor, groups: CloudGroups) -> GMMParams:
         with torch.no_grad():
@@ -146,19 +145,12 @@ def load_teacher(
     student's own batches, so it must read them as it was trained to."""
     members = load_ensemble(paths)
     theirs = input_signature(members[0])
-    head = student.config.head
-    ours = {
-        "task": task,
-        **{key: augment.get(key) for key in INPUT_KEYS},
-        "grouping": student.grouping_levels(),
-        "num_components": head.num_components,
-        "wrap_copies": head.wrap_copies,
-    }
+    ours = signature(task, augment, student)
     for key, value in theirs.items():
-        if ours.get(key) != value:
+        if ours[key] != value:
             raise ValueError(
-                f"--teacher {paths[0]}: its {key} is {value!r}, the student's {ours.get(key)!r}; "
+                f"--teacher {paths[0]}: its {key} is {value!r}, the student's {ours[key]!r}; "
                 "a teacher must share the student's task, input settings, grouping and "
                 "mixture shape"
             )
-    return Teacher([m.model for m in members], [str(p) for p in paths])
+    return Teacher([m.model for m in members])

@@ -10,27 +10,31 @@ their mixtures; `load_ensemble` refuses the first difference with a message that
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from n2m_drake.n2m.model import LoadedCheckpoint, load_checkpoint
+from n2m_drake.n2m.model import LoadedCheckpoint, N2MNet, load_checkpoint
 
 # The `augment` entries that shape a member's input (`InferenceConfig.for_checkpoint`).
 INPUT_KEYS = ("voxel_m", "num_points", "crop_radius_m", "crop_min_height_m")
 
 
-def input_signature(loaded: LoadedCheckpoint) -> dict:
-    """What a checkpoint's input and output look like: the task it places the robot for, the
+def signature(task: str | None, augment: Mapping, model: N2MNet) -> dict:
+    """What a network's input and output look like: the task it places the robot for, the
     `INPUT_KEYS` of its augmentation, its grouping levels and its mixture's shape."""
-    augment = loaded.extra.get("augment", {})
-    head = loaded.config.head
+    head = model.config.head
     return {
-        "task": loaded.extra.get("task"),
+        "task": task,
         **{key: augment.get(key) for key in INPUT_KEYS},
-        "grouping": loaded.model.grouping_levels(),
+        "grouping": model.grouping_levels(),
         "num_components": head.num_components,
         "wrap_copies": head.wrap_copies,
     }
+
+
+def input_signature(loaded: LoadedCheckpoint) -> dict:
+    """A checkpoint's `signature`, from what it stored."""
+    return signature(loaded.extra.get("task"), loaded.extra.get("augment", {}), loaded.model)
 
 
 def load_ensemble(paths: Sequence[str | os.PathLike]) -> list[LoadedCheckpoint]:
