@@ -116,6 +116,29 @@ def _split(checkpoint: Path) -> dict:
     return json.loads(metrics_file.read_text())
 
 
+def _trained_on(checkpoint: Path) -> str | None:
+    """The rollout directory `checkpoint` trained on, as its ``.config.json`` names it."""
+    config_file = checkpoint.with_suffix(".config.json")
+    if not config_file.is_file():
+        return None
+    return json.loads(config_file.read_text()).get("data")
+
+
+def _check_shared_validation(checkpoint: Path, ensemble: Sequence[Path], held_out: set) -> None:
+    """An ensemble is judged on `checkpoint`'s validation split only where every other member
+    trained on the same rollout directory and on none of those rollouts (e.g. students of one
+    split); otherwise a member may have trained on the judged scenes."""
+    data = _trained_on(checkpoint)
+    for member in ensemble:
+        trained = set(_split(member)["train_rollouts"])
+        if data is None or _trained_on(member) != data or trained & held_out:
+            raise UserError(
+                f"--rollouts val with --ensemble: {member} did not train on {checkpoint}'s "
+                f"rollout directory ({data}) without its validation split, so it may have "
+                "trained on the judged scenes; use --rollouts unseen or all"
+            )
+
+
 def evaluate(
     checkpoint: Path,
     data: Path,
@@ -133,12 +156,8 @@ def evaluate(
     re-rendered input at the same poses beside them (see the module docstring). `ensemble`:
     checkpoints run beside `checkpoint` on the same draws, all mixtures averaged (the
     augmentation and settings are `checkpoint`'s; ``unseen`` leaves out the rollouts any of
-    them trained or validated on, ``val`` is `checkpoint`'s validation split)."""
-    if ensemble and rollouts == "val":
-        raise UserError(
-            "--rollouts val with --ensemble: the validation split is the first checkpoint's, "
-            "and the others may have trained on it; use --rollouts unseen or all"
-        )
+    them trained or validated on, ``val`` is `checkpoint`'s validation split, refused unless
+    every member trained on its rollout directory without those rollouts)."""
     try:
         members = load_ensemble([checkpoint, *ensemble])
     except ValueError as e:
@@ -165,6 +184,8 @@ def evaluate(
         splits = [_split(path) for path in judged]
         if rollouts == "val":
             held_out = set(splits[0]["val_rollouts"])
+            if ensemble:
+                _check_shared_validation(checkpoint, ensemble, held_out)
         else:  # the directory's rollouts that no run trained or validated on
             used = {i for split in splits for i in split["train_rollouts"] + split["val_rollouts"]}
             held_out = {r.index for r in loaded_successes} - used

@@ -303,8 +303,28 @@ def test_an_ensembles_unseen_rollouts_are_those_no_member_used(
 def test_an_ensemble_is_refused_on_a_validation_split_or_when_it_does_not_fit(
     pick_rollouts, tiny_n2m_checkpoint, tmp_path
 ):
+    first, second = tmp_path / "a.pt", tmp_path / "b.pt"
+    for path in (first, second):
+        shutil.copy(tiny_n2m_checkpoint, path)
+        path.with_suffix(".config.json").write_text(json.dumps({"data": str(pick_rollouts)}))
+    first.with_suffix(".metrics.json").write_text(
+        json.dumps({"train_rollouts": [0], "val_rollouts": [1]})
+    )
+    # A member that trained on the judged rollout is refused; one that shares the split is not.
+    second.with_suffix(".metrics.json").write_text(
+        json.dumps({"train_rollouts": [0, 1], "val_rollouts": []})
+    )
+    with pytest.raises(UserError, match="--rollouts val with --ensemble: .*b.pt"):
+        evaluate_module.evaluate(first, pick_rollouts, "val", views=1, ensemble=[second])
+    second.with_suffix(".metrics.json").write_text(
+        json.dumps({"train_rollouts": [0], "val_rollouts": [1]})
+    )
+    rows = evaluate_module.evaluate(first, pick_rollouts, "val", views=1, ensemble=[second])
+    assert {row["rollout"] for row in rows["predictions"]} == {1}
+    # Trained on another rollout directory: its indices say nothing about these scenes.
+    second.with_suffix(".config.json").write_text(json.dumps({"data": "elsewhere"}))
     with pytest.raises(UserError, match="--rollouts val with --ensemble"):
-        evaluate_module.evaluate(tiny_n2m_checkpoint, pick_rollouts, "val", ensemble=[tmp_path])
+        evaluate_module.evaluate(first, pick_rollouts, "val", views=1, ensemble=[second])
     with pytest.raises(UserError, match="lists a checkpoint twice"):
         evaluate_module.evaluate(
             tiny_n2m_checkpoint, pick_rollouts, "all", ensemble=[tiny_n2m_checkpoint]
