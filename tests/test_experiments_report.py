@@ -401,10 +401,18 @@ def test_capture_shift_table_adds_candidates_then_shipped_and_skips_rerendered(t
            {"summary": {**summary, "checkpoint": "artifacts/checkpoints/drop.pt",
                         "input": "re-rendered views",
                         "capture_shift_prediction_m_median": 0.01}})  # fmt: skip
+    # Checkpoints averaged at test time are named as such.
+    _write(ckpt / "candidates" / "pick_big_ens.eval.json",
+           {"summary": {**summary, "checkpoint": "outputs/x/pick.pt", "command": "evaluate ens",
+                        "ensemble": ["outputs/y.pt", "outputs/z.pt"],
+                        "capture_shift_prediction_m_median": 0.03}})  # fmt: skip
+    _write(ckpt / "candidates" / "pick_big_ens.metrics.json",
+           {"train_rollouts": list(range(200)), "val_rollouts": list(range(50))})  # fmt: skip
     lines = report.capture_shift_table(tmp_path)
     rows = [line for line in lines if line.startswith("| ")][1:]  # less the header
     assert [row.split(" | ")[:3] for row in rows] == [
         ["| candidates", "pick_big", "250"],
+        ["| candidates", "pick_big_ens (ensemble of 3)", "250"],
         ["| shipped", "pick", "81"],
     ]  # the re-rendered drop evaluation is not a capture-shift figure of what runs
     assert "| 50 (val) | 0.041 m, 300 pairs |" in rows[0]

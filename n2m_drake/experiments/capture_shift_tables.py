@@ -45,8 +45,11 @@ def capture_shift_table(root: Path) -> list[str]:
         if not train:
             continue
         num_train = len(train["train_rollouts"]) + len(train["val_rollouts"])
+        name = path.name.removesuffix(".eval.json")
+        if e.get("ensemble"):  # checkpoints averaged at test time (`--ensemble`)
+            name += f" (ensemble of {1 + len(e['ensemble'])})"
         row = (
-            f"| {group} | {path.name.removesuffix('.eval.json')} | {num_train} | "
+            f"| {group} | {name} | {num_train} | "
             f"{len(e['held_out_rollouts'])} ({e.get('rollouts', 'val')}) | "
             f"{_capture_cell(e)} | {e['nll_mean']:.2f} | "
             f"{e['n2m_dist_nearest_success_m_median']:.3f} m | "
