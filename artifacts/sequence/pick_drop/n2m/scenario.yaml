@@ -249,6 +249,8 @@ sequence:
       num_samples: 100
       seed: 0
       num_draws: 1
+      ensemble: []
+      draw_order: random
     policy: ''
   - task: drop
     predictor:
@@ -256,6 +258,8 @@ sequence:
       num_samples: 100
       seed: 0
       num_draws: 1
+      ensemble: []
+      draw_order: random
     policy: ''
   start_area_m: [-2.2, -1.0, -1.5, 1.5]
   navigate_timeout_s: 30.0
