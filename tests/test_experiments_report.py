@@ -472,3 +472,14 @@ def test_ensemble_table_orders_by_forward_passes_and_leaves_out_other_scenes(tmp
     assert "- data: `collect --seed 7`" in lines
     assert "- student trained by: `train --teacher a b`" in lines
     assert lines[-1] == "Left out (other scenes): d_elsewhere, f_views2."
+    # Another collection's evaluations get a table of their own, after the larger group.
+    drop = {"data": "outputs/n2m_rollouts/drop_s7", "task": "drop", "checkpoint": "q.pt",
+            "capture_shift_prediction_m_median": 0.04}  # fmt: skip
+    _write(folder / "h_drop.eval.json", {"summary": {**summary, **drop}})
+    lines = report.ensemble_table(tmp_path)
+    headings = [line for line in lines if line.startswith("**")]
+    assert headings == ["**pick_s7** (`pick_s7`: the same 3 scenes for every row)",
+                        "**drop** (`drop_s7`: the same 3 scenes for every row)"]  # fmt: skip
+    drop_rows = lines[lines.index(headings[1]) :]
+    assert [row.split(" | ")[0] for row in drop_rows if row.startswith("| h")] == ["| h_drop"]
+    assert "Left out (other scenes): d_elsewhere, f_views2." in lines

@@ -87,21 +87,45 @@ def _member(root: Path, checkpoint: str) -> str:
 
 
 def ensemble_table(root: Path) -> list[str]:
-    """Test-time averaging on one set of scenes: every evaluation under
+    """Test-time averaging, one table per collection judged on: every evaluation under
     ``artifacts/checkpoints/ensembles/`` (`n2m.evaluate` with ``--ensemble`` and/or
-    ``--num_draws``), one row each, ordered by the forward passes a prediction costs
-    (checkpoints × draws × frames). A checkpoint distilled from an ensemble (`n2m.train
-    --teacher`: the ``teachers`` of its ``<checkpoint>.config.json``, from the repo root)
-    names its teachers. All rows are judged on the same scenes and navigation poses (those
-    most of the evaluations share: data and rollouts, then views per rollout and seed where the
-    summary records them); an evaluation of others is left out and named."""
+    ``--num_draws``), grouped by its ``data`` (collections with more evaluations first), one
+    row each (see `_ensemble_group`)."""
     paths = sorted((root / "artifacts" / "checkpoints" / "ensembles").glob("*.eval.json"))
     evaluations = [(path, load_json(path)["summary"]) for path in paths]
     if not evaluations:
         return ["_No ensemble evaluations yet._"]
+    groups: dict[str, list[tuple[Path, dict]]] = {}
+    for path, e in evaluations:
+        groups.setdefault(e["data"], []).append((path, e))
+    ordered = sorted(groups.items(), key=lambda item: (-len(item[1]), item[0]))
+    cpus = sorted({e.get("cpu", {}).get("cpu_model", "unknown CPU") for _, e in evaluations})
+    lines = [
+        "N2M alone and averaged at test time over checkpoints (`--ensemble`: every checkpoint",
+        "on the same point draws, all mixtures averaged) and over point draws (`--num_draws`),",
+        "or distilled from such an ensemble into one network (`n2m.train --teacher`), with",
+        "the voxels drawn at random or by a hash of their world voxel (`--draw_order",
+        "world_hash`: two captures of a scene draw the same voxels where they overlap), on real",
+        "captures (target ≤ 0.03 m), one table per collection of scenes none of its checkpoints",
+        "trained on. The re-rendered column is the same check on the views re-rendered from S",
+        "at both poses, the training input. Inference times are those the evaluation measured",
+        f"({', '.join(cpus)}, not the bench), for the cost ratio.",
+    ]
+    for data, group in ordered:
+        lines += ["", *_ensemble_group(root, Path(data).name, group)]
+    return lines
+
+
+def _ensemble_group(root: Path, name: str, evaluations: list[tuple[Path, dict]]) -> list[str]:
+    """One collection's table: ordered by the forward passes a prediction costs (checkpoints
+    × draws × frames). A checkpoint distilled from an ensemble (`n2m.train --teacher`: the
+    ``teachers`` of its ``<checkpoint>.config.json``, from the repo root) names its teachers.
+    All rows are judged on the same scenes and navigation poses (those most of the
+    evaluations share: rollouts, then views per rollout and seed where the summary records
+    them); an evaluation of others is left out and named."""
 
     def where(e: dict) -> str:
-        return json.dumps([e["data"], e["held_out_rollouts"]])
+        return json.dumps(e["held_out_rollouts"])
 
     scenes = Counter(where(e) for _, e in evaluations).most_common(1)[0][0]
     first = next(e for _, e in evaluations if where(e) == scenes)
@@ -114,22 +138,22 @@ def ensemble_table(root: Path) -> list[str]:
     common = poses.most_common(1)[0][0] if poses else None
     runs, other = [], []
     for path, e in evaluations:
-        name = path.name.removesuffix(".eval.json")
+        run = path.name.removesuffix(".eval.json")
         recorded = (e.get("views"), e.get("seed")) if "views" in e and "seed" in e else None
         if where(e) != scenes or None not in (common, recorded) and recorded != common:
-            other.append(name)
+            other.append(run)
             continue
         members = [e["checkpoint"], *e.get("ensemble", [])]
         draws = e.get("num_draws", 1)
         passes = len(members) * draws * e.get("num_frames", 1)
         row = (
-            f"| {name} | {', '.join(_member(root, m) for m in members)} | {draws}"
+            f"| {run} | {', '.join(_member(root, m) for m in members)} | {draws}"
             f"{' (world hash)' if e.get('draw_order') == 'world_hash' else ''} | "
             f"{passes} | {_capture_median(e)} | "
             f"{fmt(e.get('rendered_capture_shift_prediction_m_median'), 3, ' m')} | "
             f"{e['nll_mean']:.2f} | {e['inference_ms_median']:.0f} ms |"
         )
-        runs.append((passes, len(members), name, row, e))
+        runs.append((passes, len(members), run, row, e))
     runs.sort(key=lambda run: run[:3])
     trained = {}  # a distilled checkpoint's training command (its teachers are in the rows)
     for run in runs:
@@ -137,18 +161,9 @@ def ensemble_table(root: Path) -> list[str]:
             metrics = load_json((root / Path(member)).with_suffix(".metrics.json")) or {}
             if "--teacher" in metrics.get("command", ""):
                 trained.setdefault(member, metrics["command"])
-    cpus = sorted({run[4].get("cpu", {}).get("cpu_model", "unknown CPU") for run in runs})
     lines = [
-        "N2M alone and averaged at test time over checkpoints (`--ensemble`: every checkpoint",
-        "on the same point draws, all mixtures averaged) and over point draws (`--num_draws`),",
-        "or distilled from such an ensemble into one network (`n2m.train --teacher`), with",
-        "the voxels drawn at random or by a hash of their world voxel (`--draw_order",
-        "world_hash`: two captures of a scene draw the same voxels where they overlap),",
-        f"judged on the same {len(first['held_out_rollouts'])} scenes none of the checkpoints "
-        "trained on, real",
-        "captures (target ≤ 0.03 m). The re-rendered column is the same check on the views",
-        "re-rendered from S at both poses, the training input. Inference times are those the",
-        f"evaluation measured ({', '.join(cpus)}, not the bench), for the cost ratio.",
+        f"**{first.get('task', name)}** (`{name}`: the same {len(first['held_out_rollouts'])} "
+        "scenes for every row)",
         "",
         "| run | checkpoints | draws | forward passes | capture shift 0.3 m → moves | "
         "re-rendered | NLL (real) | inference |",
