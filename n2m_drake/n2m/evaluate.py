@@ -158,6 +158,8 @@ def evaluate(
     augmentation and settings are `checkpoint`'s; ``unseen`` leaves out the rollouts any of
     them trained or validated on, ``val`` is `checkpoint`'s validation split, refused unless
     every member trained on its rollout directory without those rollouts)."""
+    if ensemble and rollouts == "val":  # before any work
+        _check_shared_validation(checkpoint, ensemble, set(_split(checkpoint)["val_rollouts"]))
     try:
         members = load_ensemble([checkpoint, *ensemble])
     except ValueError as e:
@@ -184,8 +186,6 @@ def evaluate(
         splits = [_split(path) for path in judged]
         if rollouts == "val":
             held_out = set(splits[0]["val_rollouts"])
-            if ensemble:
-                _check_shared_validation(checkpoint, ensemble, held_out)
         else:  # the directory's rollouts that no run trained or validated on
             used = {i for split in splits for i in split["train_rollouts"] + split["val_rollouts"]}
             held_out = {r.index for r in loaded_successes} - used
